@@ -1,0 +1,1 @@
+"""The ``ogmkit`` command line: typer sub-apps assembled in :mod:`ogmkit.cli.main`."""

@@ -1,0 +1,20 @@
+"""The ``ogmkit`` application: one typer sub-app per command group."""
+from __future__ import annotations
+
+import typer
+
+from . import synth
+
+app = typer.Typer(help="ogmkit: LiDAR occupancy-grid-map sequences from driving logs.", no_args_is_help=True)
+app.add_typer(synth.app, name="synth")
+
+
+@app.command()
+def version():
+    """Print the ogmkit version."""
+    from .. import __version__
+    typer.echo(__version__)
+
+
+if __name__ == "__main__":
+    app()
