@@ -14,6 +14,9 @@ $(BIN)/python:
 
 # torch goes first: a CPU wheel lies on local disk; a plain resolve would pull a CUDA build.
 $(STAMP): $(BIN)/python pyproject.toml
+	@# open3d needs libusb at import time; bare Debian images lack it.
+	@ldconfig -p 2>/dev/null | grep -q libusb-1.0 || (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) \
+		|| echo "warning: could not install libusb-1.0-0 (needed by open3d): run 'sudo apt-get install libusb-1.0-0'"
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e ".[$(EXTRAS)]"
 	@touch $(STAMP)

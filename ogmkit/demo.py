@@ -1,0 +1,60 @@
+"""``make demo``: the main job on the embedded default, a synthetic world in nuScenes format.
+
+Steps (each later capability joins here): generate a synthetic nuScenes dataroot (2 scenes x 20 s),
+open it with the official devkit, and render a picture of a keyframe (LiDAR by class + six cameras).
+A rerun reuses a complete dataroot generated with the same parameters.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="demo_out")
+    p.add_argument("--scenes", type=int, default=2)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--workers", type=int, default=2)
+    a = p.parse_args(argv)
+    from .synth.write_nuscenes import SynthConfig, generate
+    out = Path(a.out)
+    root = out / "nuscenes"
+    cfg = SynthConfig(n_scenes=a.scenes, seconds=a.seconds)
+    t0 = time.perf_counter()
+    manifest_path = root / "synth_manifest.json"
+    reuse = False
+    if manifest_path.exists():
+        old = json.loads(manifest_path.read_text())
+        from dataclasses import asdict
+        reuse = old.get("config") == json.loads(json.dumps(asdict(cfg)))
+    if reuse:
+        print(f"[1/3] reusing the synthetic dataroot at {root}")
+        manifest = json.loads(manifest_path.read_text())
+    else:
+        print(f"[1/3] generating {a.scenes} synthetic scenes x {a.seconds:.0f} s in nuScenes format ...", flush=True)
+        manifest = generate(root, cfg, workers=a.workers, overwrite=True)
+        print(f"      {manifest['bytes'] / 1e6:.0f} MB, {manifest['mean_points_per_sweep']:.0f} points per sweep, "
+              f"{manifest['total_seconds']:.0f} s")
+    print("[2/3] opening it with the official nuscenes-devkit ...", flush=True)
+    from nuscenes.nuscenes import NuScenes
+    nusc = NuScenes(version=cfg.version, dataroot=str(root), verbose=False)
+    for s in nusc.scene:
+        loc = nusc.get("log", s["log_token"])["location"]
+        print(f"      {s['name']}: {loc}, {s['nbr_samples']} keyframes; {s['description']}")
+    print(f"      {len(nusc.sample_data)} sample_data, {len(nusc.sample_annotation)} annotations, "
+          f"{len(nusc.lidarseg)} lidarseg label files")
+    print("[3/3] rendering a keyframe ...", flush=True)
+    from .synth.preview import render_keyframe
+    pics = [render_keyframe(root, cfg.version, out / f"keyframe_{s['name']}.png", sample_index=10, scene_index=i)
+            for i, s in enumerate(nusc.scene)]
+    print(f"\ndone in {time.perf_counter() - t0:.0f} s. Outputs:")
+    print(f"  dataroot : {root}   (NuScenes(version='{cfg.version}', dataroot='{root}'))")
+    for pic in pics:
+        print(f"  picture  : {pic}")
+
+
+if __name__ == "__main__":
+    main()
