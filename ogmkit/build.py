@@ -1,0 +1,316 @@
+"""Scene -> arrays pipeline and the executors that run it over a dataset.
+
+:func:`build_scene` is a pure function from (source spec, scene name, build config) to the scene's
+arrays and attributes; :func:`run_scene` wraps it, writes the scene atomically and turns every error
+into a failed-scene record, so one bad scene never spoils a build. :func:`build_store` runs
+``run_scene`` over the scenes through an executor (local processes, or a Dask cluster), skipping
+scenes that are already complete, so a killed build resumes where it stopped.
+"""
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from .geometry import relative_se2, se2
+from .grid import GridSpec
+from .schema import CAMERA_SIZE, MAP_LAYERS, encode_ogm
+from .sources.base import SourceError, SourceSpec
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """How OGMs are made. Saved in every scene's ``build_config`` attribute."""
+
+    grid_shape: tuple = (128, 128)
+    resolution_m: float = 1.0 / 3.0
+    fusion: str = "ds"               #: "ds" (Dempster-Shafer) or "logodds"
+    ground: str = "radial"           #: "radial" or "ransac"
+    free_missing: bool = False       #: directions without a return count as free to the border
+    mark_ego: bool = False           #: mark the ego footprint occupied
+    cameras: bool = True
+    maps: bool = True
+    camera_size: int = CAMERA_SIZE
+
+    @property
+    def grid(self) -> GridSpec:
+        return GridSpec(shape=tuple(self.grid_shape), resolution_m=self.resolution_m)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["grid_shape"] = list(self.grid_shape)
+        return d
+
+
+@dataclass
+class SceneResult:
+    name: str
+    arrays: dict
+    attrs: dict
+
+
+@dataclass
+class SceneReport:
+    name: str
+    status: str                  #: built | skipped | failed
+    frames: int = 0
+    seconds: float = 0.0
+    message: str = ""
+    notes: list = field(default_factory=list)
+
+
+def open_source(spec: SourceSpec):
+    if spec.kind == "nuscenes":
+        from .sources.nuscenes import NuScenesSource
+        return NuScenesSource(spec)
+    if spec.kind == "waymo":
+        from .sources.waymo import WaymoSource
+        return WaymoSource(spec)
+    raise ValueError(f"unknown source kind {spec.kind!r}")
+
+
+def _se2_of(T: np.ndarray) -> np.ndarray:
+    return se2(float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 0], T[0, 0])))
+
+
+def decode_image(rec, size: int) -> np.ndarray:
+    """Decode one camera image to (3, size, size) uint8, letting JPEG decode at reduced scale."""
+    from PIL import Image
+    import io
+    src = io.BytesIO(rec.data) if rec.data is not None else rec.path
+    try:
+        with Image.open(src) as im:
+            im.draft("RGB", (size, size))      # DCT-domain downscale (1/2, 1/4, 1/8) when possible
+            im = im.convert("RGB").resize((size, size), Image.BILINEAR)
+            return np.asarray(im).transpose(2, 0, 1).copy()
+    except FileNotFoundError:
+        raise SourceError(f"missing camera file {rec.path}") from None
+    except OSError as e:
+        raise SourceError(f"camera file {rec.path or rec.channel}: cannot be decoded ({e})") from None
+
+
+def _cameras(src, scene: str, timestamps: np.ndarray, size: int) -> tuple[dict | None, list[str]]:
+    records = src.camera_records(scene)
+    if not records:
+        return None, ["no camera data: camera absent"]
+    channels = list(records)
+    n_ct = max(len(r) for r in records.values())
+    imgs = np.zeros((n_ct, len(channels), 3, size, size), np.uint8)
+    cts = np.zeros((n_ct, len(channels)), np.int64)
+    index = np.zeros((len(timestamps), len(channels)), np.int32)
+    K = np.zeros((len(channels), 3, 3), np.float32)
+    E = np.zeros((len(channels), 4, 4), np.float64)
+    for c, ch in enumerate(channels):
+        recs = records[ch]
+        if not recs:
+            return None, [f"camera {ch} has no images: camera absent"]
+        for k, rec in enumerate(recs):
+            try:
+                imgs[k, c] = decode_image(rec, size)
+            except SourceError as e:
+                return None, [f"{e}: camera absent"]
+            cts[k, c] = rec.timestamp_us
+        for k in range(len(recs), n_ct):           # a channel with fewer images repeats its last one
+            imgs[k, c] = imgs[len(recs) - 1, c]
+            cts[k, c] = recs[-1].timestamp_us
+        ts = np.array([r.timestamp_us for r in recs])
+        j = np.clip(np.searchsorted(ts, timestamps), 1, len(ts) - 1) if len(ts) > 1 else np.zeros(len(timestamps), int)
+        if len(ts) > 1:
+            j = np.where(np.abs(ts[j - 1] - timestamps) <= np.abs(ts[j] - timestamps), j - 1, j)
+        index[:, c] = j
+        r0 = recs[0]
+        S = np.diag([size / r0.width, size / r0.height, 1.0])
+        K[c] = (S @ r0.intrinsic).astype(np.float32)
+        E[c] = r0.ego_from_camera
+    arrays = dict(camera=imgs, camera_timestamp=cts, camera_index=index, camera_intrinsic=K, camera_extrinsic=E)
+    return dict(arrays=arrays, channels=channels), []
+
+
+def build_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, progress: Callable | None = None) -> SceneResult:
+    """The scene's arrays: fused OGMs for every LiDAR frame, poses, timestamps, cameras, maps."""
+    from .occupancy import OccupancyFusion, measure_sweep
+    src = open_source(spec)
+    info = src.scene_info(scene)
+    grid = cfg.grid
+    fusion = OccupancyFusion(grid=grid, model=cfg.fusion)
+    n = info.n_frames
+    ogm = np.zeros((n, *grid.shape), np.uint8)
+    poses = np.zeros((n, 4, 4))
+    ts = np.zeros(n, np.int64)
+    tokens, key = [], np.zeros(n, bool)
+    notes = list(info.notes)
+    want_map = cfg.maps and info.has_map
+    maps = np.zeros((n, len(MAP_LAYERS), *grid.shape), np.uint8) if want_map else None
+    prev = None
+    invalid = 0
+    i = -1
+    for i, fr in enumerate(src.frames(scene)):
+        m = measure_sweep(fr.points, fr.sensor_origin[:2], grid, ground_method=cfg.ground,
+                          free_missing=cfg.free_missing, mark_ego=cfg.mark_ego)
+        cur = _se2_of(fr.world_from_ego)
+        p = fusion.update(m.measurement, None if prev is None else relative_se2(prev, cur))
+        prev = cur
+        ogm[i] = encode_ogm(p)
+        poses[i] = fr.world_from_ego
+        ts[i] = fr.timestamp_us
+        tokens.append(fr.token)
+        key[i] = fr.is_keyframe
+        invalid += fr.invalid_points
+        if want_map:
+            try:
+                maps[i] = src.map_raster(scene, fr.world_from_ego, grid)
+            except SourceError as e:
+                notes.append(f"{e}: map absent")
+                want_map, maps = False, None
+        if progress is not None:
+            progress(i + 1, n)
+    if i + 1 != n:
+        raise SourceError(f"scene {scene}: expected {n} LiDAR frames, read {i + 1}")
+    if invalid:
+        notes.append(f"{invalid} NaN/inf LiDAR points dropped")
+    arrays = dict(ogm=ogm, ego_pose=poses, timestamp=ts, token=np.array(tokens, dtype=str), is_keyframe=key)
+    modalities = dict(ogm=True, map=bool(want_map), camera=False)
+    channels = []
+    if want_map:
+        arrays["map"] = maps
+    if cfg.cameras and info.camera_channels:
+        cams, cam_notes = _cameras(src, scene, ts, cfg.camera_size)
+        notes += cam_notes
+        if cams is not None:
+            arrays.update(cams["arrays"])
+            modalities["camera"] = True
+            channels = cams["channels"]
+    elif cfg.cameras:
+        notes.append("no camera channels: camera absent")
+    rate = float(1e6 / np.median(np.diff(ts))) if n > 1 else 0.0
+    attrs = dict(location=info.location, source=spec.kind, rate_hz=round(rate, 3), modalities=modalities,
+                 build_config=cfg.to_json(), notes=notes, camera_channels=channels,
+                 map_layers=list(MAP_LAYERS) if want_map else [])
+    return SceneResult(name=scene, arrays=arrays, attrs=attrs)
+
+
+def run_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, store_path: str,
+              progress: Callable | None = None) -> SceneReport:
+    """Build and write one scene; never raises for bad input (the report says what failed)."""
+    from .store import write_scene
+    t0 = time.perf_counter()
+    if progress is not None:
+        progress(scene, 0, 1)
+    try:
+        res = build_scene(spec, scene, cfg, None if progress is None else (lambda d, n: progress(scene, d, n)))
+        write_scene(store_path, scene, res.arrays, res.attrs)
+        return SceneReport(scene, "built", frames=int(res.arrays["ogm"].shape[0]),
+                           seconds=time.perf_counter() - t0, notes=res.attrs["notes"])
+    except SourceError as e:
+        return SceneReport(scene, "failed", seconds=time.perf_counter() - t0, message=str(e))
+    except Exception as e:  # noqa: BLE001 - a bug or an unforeseen fault must not stop other scenes
+        tb = traceback.format_exc(limit=3)
+        return SceneReport(scene, "failed", seconds=time.perf_counter() - t0,
+                           message=f"scene {scene}: {type(e).__name__}: {e}\n{tb}")
+
+
+# ---------------------------------------------------------------------- executors
+class LocalExecutor:
+    """Scenes in-process (workers=1) or in a pool of local processes."""
+
+    def __init__(self, workers: int = 1):
+        self.workers = max(1, int(workers))
+
+    def map_unordered(self, fn, jobs: list[tuple]) -> Iterable:
+        if self.workers == 1:
+            for job in jobs:
+                yield fn(*job)
+            return
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn")) as ex:
+            futs = [ex.submit(fn, *job) for job in jobs]
+            for f in as_completed(futs):
+                yield f.result()
+
+
+class DaskExecutor:
+    """Scenes on a Dask distributed cluster (the store path must be visible to the workers)."""
+
+    def __init__(self, scheduler: str | None = None, client=None):
+        if client is None:
+            from .._optional import optional_import
+            distributed = optional_import("distributed")
+            client = distributed.Client(scheduler)
+        self.client = client
+
+    def map_unordered(self, fn, jobs: list[tuple]) -> Iterable:
+        from distributed import as_completed
+        futs = [self.client.submit(fn, *job, pure=False) for job in jobs]
+        for f in as_completed(futs):
+            yield f.result()
+
+
+def build_store(spec: SourceSpec, out: str | Path, cfg: BuildConfig, scenes: list[str] | None = None,
+                executor=None, overwrite: bool = False, on_report: Callable | None = None,
+                frame_progress: Callable | None = None) -> list[SceneReport]:
+    """Build (or resume) a store. Returns one report per requested scene."""
+    from .store import StoreLock, clean_partials, complete_scenes, consolidate, create_or_open
+    out = Path(out)
+    src = open_source(spec)
+    available = src.scenes()
+    if scenes is None:
+        scenes = available
+    missing = [s for s in scenes if s not in available]
+    reports = [SceneReport(s, "failed", message=f"scene {s} is not in the dataset") for s in missing]
+    todo_all = [s for s in scenes if s in available]
+    executor = executor or LocalExecutor(1)
+    with StoreLock(out):
+        create_or_open(out, cfg.grid, spec.kind, overwrite=overwrite)
+        clean_partials(out)
+        done = set(complete_scenes(out))
+        todo = []
+        for s in todo_all:
+            if s in done:
+                rep = SceneReport(s, "skipped", message="already complete")
+                reports.append(rep)
+                if on_report:
+                    on_report(rep)
+            else:
+                todo.append(s)
+        in_process = isinstance(executor, LocalExecutor) and executor.workers == 1
+        extra = (frame_progress,) if in_process and frame_progress is not None else ()
+        for rep in executor.map_unordered(run_scene, [(spec, s, cfg, str(out)) + extra for s in todo]):
+            reports.append(rep)
+            if rep.status == "built":
+                consolidate(out)
+            if on_report:
+                on_report(rep)
+        consolidate(out)
+    order = {s: i for i, s in enumerate(scenes)}
+    reports.sort(key=lambda r: order.get(r.name, 0))
+    return reports
+
+
+def summary_dict(reports: list[SceneReport]) -> dict:
+    return dict(built=sum(r.status == "built" for r in reports), skipped=sum(r.status == "skipped" for r in reports),
+                failed=sum(r.status == "failed" for r in reports), frames=sum(r.frames for r in reports),
+                seconds=round(sum(r.seconds for r in reports), 2))
+
+
+def load_manifest_scenes(split: str, kind: str) -> list[str]:
+    """Scene names of a split: a name in manifests/<kind>_splits.json, or a path to a JSON/text list."""
+    p = Path(split)
+    if p.exists():
+        if p.suffix == ".json":
+            data = json.loads(p.read_text())
+            return list(data) if isinstance(data, list) else list(data["scenes"])
+        return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    manifests = Path(__file__).resolve().parents[1] / "manifests"
+    for f in (manifests / f"{kind}_splits.json", manifests / "synthetic_splits.json"):
+        if f.exists():
+            data = json.loads(f.read_text())
+            if split in data["splits"]:
+                return list(data["splits"][split])
+    raise ValueError(f"unknown split {split!r}: not a file and not in manifests/{kind}_splits.json or "
+                     f"manifests/synthetic_splits.json")

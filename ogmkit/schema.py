@@ -1,0 +1,156 @@
+"""The store schema, defined once: arrays, dimensions, dtypes, units, and its validation.
+
+A store is a Zarr (v3) group::
+
+    /                       attrs: schema_version, grid, created_by, source_kind
+    /scenes/<scene name>/   attrs: location, source, n_frames, rate_hz, modalities, build_config,
+                                   notes, complete
+        ogm                 (time, y, x)                uint8   occupancy probability (CF scale 1/254)
+        ego_pose            (time, row, col)            float64 world_from_ego, 4 x 4
+        timestamp           (time,)                     int64   microseconds
+        token               (time,)                     str     source sample_data token / frame id
+        is_keyframe         (time,)                     bool
+        map                 (time, layer, y, x)         uint8   0/1: drivable_area, stop_line, ped_crossing
+        camera              (camera_time, view, rgb, cam_y, cam_x)  uint8  images at the cameras' own rate
+        camera_timestamp    (camera_time, view)         int64   microseconds
+        camera_index        (time, view)                int32   nearest camera_time of each frame
+        camera_intrinsic    (view, row3, col3)          float32 pixels, for the stored 224 x 224 images
+        camera_extrinsic    (view, row, col)            float64 ego_from_camera (x right, y down, z forward)
+
+The ``view`` axis follows the scene attribute ``camera_channels`` (nuScenes: CAM_FRONT, CAM_FRONT_LEFT,
+CAM_FRONT_RIGHT, CAM_BACK, CAM_BACK_LEFT, CAM_BACK_RIGHT).
+
+Dimension names are stored as Zarr v3 ``dimension_names``, so ``xarray.open_zarr(store,
+group="scenes/<name>")`` opens every scene and decodes ``ogm`` to probabilities with its CF
+``scale_factor``. Cameras are stored at their own rate with an index (``camera_index``), not copied
+per OGM frame: at nuScenes' 12 Hz against 20 Hz LiDAR that saves 40 % of the dominant bytes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+OGM_SCALE = 1.0 / 254.0        #: stored uint8 q decodes to p = q / 254 (127 -> 0.5 exactly)
+MAP_LAYERS = ("drivable_area", "stop_line", "ped_crossing")
+CAMERA_SIZE = 224
+FRAMES_PER_CHUNK = 32          #: time chunk: windows of 20-35 frames touch at most 2 chunks
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    name: str
+    dims: tuple
+    dtype: str
+    units: str
+    description: str
+    modality: str = "ogm"      #: arrays of a modality exist iff the scene's modalities say so
+
+
+ARRAYS = {
+    a.name: a for a in [
+        ArraySpec("ogm", ("time", "y", "x"), "uint8", "1", "occupancy probability, 0.5 = unknown"),
+        ArraySpec("ego_pose", ("time", "row", "col"), "float64", "m", "world_from_ego 4 x 4"),
+        ArraySpec("timestamp", ("time",), "int64", "microseconds", "frame timestamp"),
+        ArraySpec("token", ("time",), "str", "", "source frame token"),
+        ArraySpec("is_keyframe", ("time",), "bool", "", "frame is a dataset keyframe"),
+        ArraySpec("map", ("time", "layer", "y", "x"), "uint8", "1", "map layers: " + ", ".join(MAP_LAYERS), "map"),
+        ArraySpec("camera", ("camera_time", "view", "rgb", "cam_y", "cam_x"), "uint8", "1",
+                  "camera images, resized to 224 x 224", "camera"),
+        ArraySpec("camera_timestamp", ("camera_time", "view"), "int64", "microseconds", "image timestamps",
+                  "camera"),
+        ArraySpec("camera_index", ("time", "view"), "int32", "", "camera_time nearest each frame", "camera"),
+        ArraySpec("camera_intrinsic", ("view", "row3", "col3"), "float32", "pixels",
+                  "intrinsics for the stored image size", "camera"),
+        ArraySpec("camera_extrinsic", ("view", "row", "col"), "float64", "m",
+                  "ego_from_camera 4 x 4 (x right, y down, z forward)", "camera"),
+    ]
+}
+
+
+class SchemaError(ValueError):
+    """A store does not follow the schema; the message names the scene, the array and the fault."""
+
+
+def encode_ogm(p: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(np.asarray(p, np.float64) * 254.0), 0, 254).astype(np.uint8)
+
+
+def decode_ogm(q: np.ndarray) -> np.ndarray:
+    return np.asarray(q, np.float32) * np.float32(OGM_SCALE)
+
+
+def array_attrs(spec: ArraySpec) -> dict:
+    attrs = dict(units=spec.units, long_name=spec.description)
+    if spec.name == "ogm":
+        attrs.update(scale_factor=OGM_SCALE, add_offset=0.0, valid_min=0, valid_max=254)
+    return attrs
+
+
+def validate_scene(name: str, group, grid_shape: tuple) -> list[str]:
+    """Return the list of faults of one scene group (empty when valid)."""
+    faults = []
+    attrs = dict(group.attrs)
+    for key in ("location", "source", "n_frames", "rate_hz", "modalities", "build_config", "complete"):
+        if key not in attrs:
+            faults.append(f"scene {name}: attribute {key!r} missing")
+    if not attrs.get("complete", False):
+        faults.append(f"scene {name}: not marked complete")
+    modalities = attrs.get("modalities", {})
+    n = attrs.get("n_frames")
+    H, W = grid_shape
+    members = set(group.array_keys())
+    for spec in ARRAYS.values():
+        expected = spec.modality == "ogm" or modalities.get(spec.modality, False)
+        if not expected:
+            if spec.name in members:
+                faults.append(f"scene {name}: array {spec.name!r} present but modality {spec.modality!r} is absent")
+            continue
+        if spec.name not in members:
+            faults.append(f"scene {name}: array {spec.name!r} missing")
+            continue
+        a = group[spec.name]
+        dims = tuple(a.metadata.dimension_names or ())
+        if dims != spec.dims:
+            faults.append(f"scene {name}: array {spec.name!r} has dimensions {dims}, expected {spec.dims}")
+        dt = a.dtype
+        ok_dtype = (dt.kind in "OUT" or str(dt).startswith("StringDType")) if spec.dtype == "str" \
+            else np.dtype(dt) == np.dtype(spec.dtype)
+        if not ok_dtype:
+            faults.append(f"scene {name}: array {spec.name!r} has dtype {dt}, expected {spec.dtype}")
+        if "time" in spec.dims and n is not None and a.shape[spec.dims.index("time")] != n:
+            faults.append(f"scene {name}: array {spec.name!r} has {a.shape[spec.dims.index('time')]} frames, "
+                          f"attribute n_frames says {n}")
+        if spec.name == "ogm" and tuple(a.shape[1:]) != (H, W):
+            faults.append(f"scene {name}: ogm cells {tuple(a.shape[1:])} differ from the grid {H, W}")
+        if spec.name == "map" and tuple(a.shape[1:]) != (len(MAP_LAYERS), H, W):
+            faults.append(f"scene {name}: map shape {tuple(a.shape[1:])}, expected {(len(MAP_LAYERS), H, W)}")
+    if faults:
+        return faults
+    # Values.
+    ogm = group["ogm"][:]
+    if ogm.max(initial=0) > 254:
+        faults.append(f"scene {name}: ogm has values above 254 (probability > 1)")
+    pose = group["ego_pose"][:]
+    if not np.isfinite(pose).all():
+        faults.append(f"scene {name}: ego_pose has non-finite values")
+    else:
+        R = pose[:, :3, :3]
+        err = np.abs(np.einsum("tij,tkj->tik", R, R) - np.eye(3)).max(initial=0)
+        if err > 1e-4 or np.abs(pose[:, 3] - [0, 0, 0, 1]).max(initial=0) > 1e-9:
+            faults.append(f"scene {name}: ego_pose is not a rigid transform (orthogonality error {err:.2g})")
+    ts = group["timestamp"][:]
+    if len(ts) > 1 and not (np.diff(ts) > 0).all():
+        faults.append(f"scene {name}: timestamps are not strictly increasing")
+    if modalities.get("map"):
+        mp = group["map"]
+        if mp[: min(len(ts), 4)].max(initial=0) > 1:
+            faults.append(f"scene {name}: map values outside 0/1")
+    if modalities.get("camera"):
+        ci = group["camera_index"][:]
+        nct = group["camera"].shape[0]
+        if ci.min(initial=0) < 0 or ci.max(initial=0) >= nct:
+            faults.append(f"scene {name}: camera_index outside [0, {nct})")
+    return faults

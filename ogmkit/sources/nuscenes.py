@@ -1,0 +1,223 @@
+"""nuScenes source: LIDAR_TOP sweeps, the six cameras and the map expansion, through the devkit.
+
+Works on full downloads (20 Hz sweeps) and on keyframes-only or partial downloads: when *no*
+LIDAR_TOP file under ``sweeps/`` exists for a scene, the scene is read from its keyframes (about
+2 Hz) and the actual rate is recorded; when only some sweep files are missing the scene is bad input
+and fails with the name of the first missing file.
+"""
+from __future__ import annotations
+
+import os
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from .._optional import optional_import
+from ..geometry import matrix_from_pose
+from .base import CameraRecord, Frame, SceneInfo, SourceError, SourceSpec
+
+CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
+                   "CAM_BACK_RIGHT")
+MAP_LAYERS = ("drivable_area", "stop_line", "ped_crossing")
+POINT_DIMS = 5  #: x, y, z, intensity, ring (float32)
+
+
+def read_pcd_bin(path: str | Path, scene: str = "") -> np.ndarray:
+    """Read a nuScenes ``.pcd.bin`` (N x 5 float32). Raises SourceError on a missing or truncated file."""
+    path = Path(path)
+    where = f"scene {scene}: " if scene else ""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise SourceError(f"{where}missing LiDAR file {path}") from None
+    if size == 0 or size % (4 * POINT_DIMS):
+        raise SourceError(f"{where}{path}: {size} bytes is not a positive multiple of {4 * POINT_DIMS} "
+                          f"({POINT_DIMS} float32 per point): truncated or corrupt")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, POINT_DIMS)
+
+
+class NuScenesSource:
+    """Reads a nuScenes dataroot (any version folder) through the official devkit."""
+
+    kind = "nuscenes"
+
+    def __init__(self, spec: SourceSpec):
+        self.spec = spec
+        self.root = Path(spec.dataroot)
+        self._maps = {}
+        self._map_cache = {}
+
+    def __getstate__(self):
+        # Re-open the devkit in the receiving process (it is large and cheap to reload per worker).
+        return {"spec": self.spec}
+
+    def __setstate__(self, state):
+        self.__init__(state["spec"])
+
+    @cached_property
+    def nusc(self):
+        NuScenes = optional_import("nuscenes.nuscenes").NuScenes
+        table_root = self.root / self.spec.version
+        if not self.root.is_dir():
+            raise SourceError(f"dataroot {self.root} does not exist")
+        if not table_root.is_dir():
+            found = sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+            raise SourceError(f"{self.root}: no version folder {self.spec.version!r} (found: {found or 'none'})")
+        try:
+            return NuScenes(version=self.spec.version, dataroot=str(self.root), verbose=False)
+        except FileNotFoundError as e:
+            raise SourceError(f"{self.root}: cannot open version {self.spec.version}: missing table "
+                              f"{e.filename}") from None
+        except (ValueError, KeyError, AssertionError) as e:
+            raise SourceError(f"{self.root}: cannot open version {self.spec.version}: {type(e).__name__}: {e}") \
+                from None
+
+    # ------------------------------------------------------------------ scenes
+    def scenes(self) -> list[str]:
+        return [s["name"] for s in self.nusc.scene]
+
+    def _scene(self, name: str) -> dict:
+        for s in self.nusc.scene:
+            if s["name"] == name:
+                return s
+        raise SourceError(f"scene {name} is not in {self.root}/{self.spec.version}")
+
+    def location(self, scene: str) -> str:
+        return self.nusc.get("log", self._scene(scene)["log_token"])["location"]
+
+    def _chain(self, scene: str, channel: str) -> list[dict]:
+        """All sample_data of a channel in the scene, in time order (keyframes and sweeps)."""
+        nusc = self.nusc
+        s = self._scene(scene)
+        first = nusc.get("sample", s["first_sample_token"])
+        if channel not in first["data"]:
+            return []
+        sd = nusc.get("sample_data", first["data"][channel])
+
+        def in_scene(rec):
+            return bool(rec["sample_token"]) and nusc.get("sample", rec["sample_token"])["scene_token"] == s["token"]
+
+        while sd["prev"]:
+            prev = nusc.get("sample_data", sd["prev"])
+            if not in_scene(prev):
+                break
+            sd = prev
+        out = [sd]
+        while sd["next"]:
+            sd = nusc.get("sample_data", sd["next"])
+            if not in_scene(sd):
+                break
+            out.append(sd)
+        return out
+
+    def _lidar_records(self, scene: str) -> tuple[list[dict], list[str]]:
+        chain = self._chain(scene, "LIDAR_TOP")
+        if not chain:
+            raise SourceError(f"scene {scene}: no LIDAR_TOP sample_data")
+        exists = [os.path.exists(self.root / sd["filename"]) for sd in chain]
+        notes = []
+        sweeps = [(sd, e) for sd, e in zip(chain, exists) if not sd["is_key_frame"]]
+        if sweeps and not any(e for _, e in sweeps):
+            chain = [sd for sd in chain if sd["is_key_frame"]]
+            notes.append(f"no LIDAR_TOP files under sweeps/ ({len(sweeps)} listed): built from keyframes only")
+        return chain, notes
+
+    def scene_info(self, scene: str) -> SceneInfo:
+        chain, notes = self._lidar_records(scene)
+        ts = np.array([sd["timestamp"] for sd in chain])
+        rate = float(1e6 / np.median(np.diff(ts))) if len(ts) > 1 else 0.0
+        cams = []
+        first = self.nusc.get("sample", self._scene(scene)["first_sample_token"])
+        for ch in CAMERA_CHANNELS:
+            if ch in first["data"]:
+                cams.append(ch)
+        loc = self.location(scene)
+        has_map = (self.root / "maps" / "expansion" / f"{loc}.json").exists()
+        if not has_map:
+            notes.append(f"no map expansion file {self.root / 'maps' / 'expansion' / (loc + '.json')}: map absent")
+        return SceneInfo(name=scene, location=loc, n_frames=len(chain), rate_hz=round(rate, 3),
+                         camera_channels=cams, has_map=has_map, notes=notes)
+
+    # ------------------------------------------------------------------ frames
+    def _ego_from_sensor(self, sd: dict) -> np.ndarray:
+        cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        return matrix_from_pose(cs["translation"], cs["rotation"])
+
+    def world_from_ego(self, sd: dict) -> np.ndarray:
+        ep = self.nusc.get("ego_pose", sd["ego_pose_token"])
+        return matrix_from_pose(ep["translation"], ep["rotation"])
+
+    def frames(self, scene: str):
+        chain, _ = self._lidar_records(scene)
+        for i, sd in enumerate(chain):
+            pts = read_pcd_bin(self.root / sd["filename"], scene)
+            xyz = pts[:, :3]
+            finite = np.isfinite(xyz).all(axis=1)
+            n_bad = int((~finite).sum())
+            if n_bad:
+                pts = pts[finite]
+            E = self._ego_from_sensor(sd)
+            p_ego = (pts[:, :3].astype(np.float64) @ E[:3, :3].T + E[:3, 3]).astype(np.float32)
+            yield Frame(index=i, timestamp_us=int(sd["timestamp"]), token=sd["token"],
+                        world_from_ego=self.world_from_ego(sd), points=p_ego, sensor_origin=E[:3, 3].copy(),
+                        is_keyframe=bool(sd["is_key_frame"]), intensity=pts[:, 3].copy(), invalid_points=n_bad)
+
+    # ----------------------------------------------------------------- cameras
+    def camera_records(self, scene: str) -> dict[str, list[CameraRecord]]:
+        out = {}
+        for ch in self.scene_info(scene).camera_channels:
+            recs = []
+            for sd in self._chain(scene, ch):
+                cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+                recs.append(CameraRecord(channel=ch, timestamp_us=int(sd["timestamp"]),
+                                         path=str(self.root / sd["filename"]),
+                                         intrinsic=np.array(cs["camera_intrinsic"], np.float64),
+                                         ego_from_camera=matrix_from_pose(cs["translation"], cs["rotation"]),
+                                         width=int(sd["width"]), height=int(sd["height"])))
+            out[ch] = recs
+        return out
+
+    # --------------------------------------------------------------------- map
+    def _map(self, location: str):
+        if location not in self._maps:
+            NuScenesMap = optional_import("nuscenes.map_expansion.map_api").NuScenesMap
+            path = self.root / "maps" / "expansion" / f"{location}.json"
+            if not path.exists():
+                raise SourceError(f"missing map expansion file {path}")
+            try:
+                self._maps[location] = NuScenesMap(dataroot=str(self.root), map_name=location)
+            except Exception as e:  # noqa: BLE001 - the devkit raises many kinds on a bad file
+                raise SourceError(f"{path}: cannot be read by NuScenesMap: {type(e).__name__}: {e}") from None
+        return self._maps[location]
+
+    def _scene_map(self, scene: str, grid, res: float):
+        """Map layers rasterised once over the scene's whole drive (axis-aligned, ``res`` metres)."""
+        key = (scene, res)
+        if key not in self._map_cache:
+            chain, _ = self._lidar_records(scene)
+            xy = np.array([self.world_from_ego(sd)[:2, 3] for sd in chain])
+            margin = float(np.hypot(*grid.extent_m)) / 2 + 2.0
+            lo, hi = xy.min(0) - margin, xy.max(0) + margin
+            size = hi - lo
+            canvas = (int(np.ceil(size[1] / res)), int(np.ceil(size[0] / res)))
+            centre = lo + np.array([canvas[1], canvas[0]]) * res / 2
+            m = self._map(self.location(scene))
+            mask = m.get_map_mask((float(centre[0]), float(centre[1]), canvas[0] * res, canvas[1] * res), 0.0,
+                                  list(MAP_LAYERS), canvas)
+            # Row r, column c of the devkit's mask is the point (x0 + (c + 0.5) res, y0 + (r + 0.5) res).
+            origin = centre - np.array([canvas[1], canvas[0]]) * res / 2
+            self._map_cache[key] = (mask.astype(np.uint8), origin)
+        return self._map_cache[key]
+
+    def map_raster(self, scene: str, world_from_ego: np.ndarray, grid, res: float = 0.1) -> np.ndarray | None:
+        """(3, H, W) uint8 0/1 layers (drivable_area, stop_line, ped_crossing) sampled at the cell centres."""
+        mask, origin = self._scene_map(scene, grid, res)
+        centres = grid.cell_centres().reshape(-1, 2)           # ego (x, y) of every cell, row-major
+        w = centres @ world_from_ego[:2, :2].T + world_from_ego[:2, 3]
+        c = np.floor((w[:, 0] - origin[0]) / res).astype(np.int64)
+        r = np.floor((w[:, 1] - origin[1]) / res).astype(np.int64)
+        inside = (r >= 0) & (r < mask.shape[1]) & (c >= 0) & (c < mask.shape[2])
+        out = np.zeros((mask.shape[0], centres.shape[0]), np.uint8)
+        out[:, inside] = mask[:, r[inside], c[inside]]
+        return out.reshape(mask.shape[0], *grid.shape)
