@@ -298,19 +298,31 @@ def summary_dict(reports: list[SceneReport]) -> dict:
                 seconds=round(sum(r.seconds for r in reports), 2))
 
 
-def load_manifest_scenes(split: str, kind: str) -> list[str]:
-    """Scene names of a split: a name in manifests/<kind>_splits.json, or a path to a JSON/text list."""
+def load_manifest_scenes(split: str, kind: str, available: list[str] | None = None) -> list[str]:
+    """Scene names of a split: a path to a JSON/text list of names, or a split name in
+    ``manifests/<kind>_splits.json`` or ``manifests/synthetic_splits.json`` (the first manifest whose
+    split names scenes of ``available``, when given). Raises ValueError when nothing matches."""
     p = Path(split)
     if p.exists():
         if p.suffix == ".json":
             data = json.loads(p.read_text())
-            return list(data) if isinstance(data, list) else list(data["scenes"])
-        return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+            names = list(data) if isinstance(data, list) else list(data["scenes"])
+        else:
+            names = [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+        return [n for n in names if available is None or n in available]
     manifests = Path(__file__).resolve().parents[1] / "manifests"
+    known = []
     for f in (manifests / f"{kind}_splits.json", manifests / "synthetic_splits.json"):
         if f.exists():
             data = json.loads(f.read_text())
+            known += list(data["splits"])
             if split in data["splits"]:
-                return list(data["splits"][split])
-    raise ValueError(f"unknown split {split!r}: not a file and not in manifests/{kind}_splits.json or "
-                     f"manifests/synthetic_splits.json")
+                names = list(data["splits"][split])
+                if available is None:
+                    return names
+                names = [n for n in names if n in available]
+                if names:
+                    return names
+    if split in known:
+        raise ValueError(f"split {split!r} names none of the dataset's scenes")
+    raise ValueError(f"unknown split {split!r}: not a file, and not one of {sorted(set(known))} in manifests/")

@@ -40,22 +40,20 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
     spec = SourceSpec(kind, str(dataroot), version)
     cfg = BuildConfig(grid_shape=(cells, cells), resolution_m=resolution, fusion=fusion.value, ground=ground.value,
                       free_missing=free_missing, cameras=cameras, maps=maps)
-    wanted = list(scenes or [])
-    if split:
-        try:
-            wanted += load_manifest_scenes(split, kind)
-        except ValueError as e:
-            console.print(f"[red]error:[/red] {e}")
-            raise typer.Exit(2)
-    ex = DaskExecutor(scheduler) if executor == ExecutorKind.dask else LocalExecutor(workers)
     try:
         from ..build import open_source
         available = open_source(spec).scenes()
     except SourceError as e:
-        console.print(f"[red]error:[/red] {e}")
+        typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
-    if split and not scenes:
-        wanted = [s for s in wanted if s in available]     # a split names scenes of the full dataset
+    wanted = list(scenes or [])
+    if split:
+        try:
+            wanted += load_manifest_scenes(split, kind, available)
+        except ValueError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2)
+    ex = DaskExecutor(scheduler) if executor == ExecutorKind.dask else LocalExecutor(workers)
     target = wanted or available
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as prog:
@@ -66,9 +64,7 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
             prog.advance(overall)
             style = {"built": "green", "skipped": "cyan", "failed": "red"}[rep.status]
             prog.console.print(f"[{style}]{rep.status:7s}[/{style}] {rep.name} {rep.frames} frames "
-                               f"{rep.seconds:.1f} s {rep.message.splitlines()[0] if rep.message else ''}")
-            for note in rep.notes:
-                prog.console.print(f"         note: {note}")
+                               f"{rep.seconds:.1f} s")
 
         def frame_progress(scene, done, total):
             if scene not in frames_task:
@@ -79,10 +75,10 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
             reports = build_store(spec, out, cfg, scenes=target, executor=ex, overwrite=overwrite,
                                   on_report=on_report, frame_progress=frame_progress)
         except StoreLocked as e:
-            console.print(f"[red]error:[/red] {e}")
+            typer.echo(f"error: {e}", err=True)
             raise typer.Exit(3)
         except SourceError as e:
-            console.print(f"[red]error:[/red] {e}")
+            typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2)
     table = Table(title=f"ogmkit build {kind} -> {out}")
     for col in ("scene", "status", "frames", "seconds", "message"):
@@ -93,6 +89,11 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
     table.add_row("total", f"{s['built']} built, {s['skipped']} skipped, {s['failed']} failed", str(s["frames"]),
                   f"{s['seconds']:.1f}", "")
     Console().print(table)
+    for r in reports:                       # full messages, never cropped by the table or the terminal
+        if r.status == "failed":
+            typer.echo(f"FAILED {r.name}: {r.message}", err=True)
+        for note in r.notes:
+            typer.echo(f"note {r.name}: {note}", err=True)
     if s["failed"]:
         raise typer.Exit(1)
 
