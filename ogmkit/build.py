@@ -17,7 +17,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from .geometry import relative_se2, se2
+from .geometry import se2
 from .grid import GridSpec
 from .schema import CAMERA_SIZE, MAP_LAYERS, encode_ogm
 from .sources.base import SourceError, SourceSpec
@@ -64,7 +64,18 @@ class SceneReport:
     notes: list = field(default_factory=list)
 
 
+_SOURCES: dict = {}
+
+
 def open_source(spec: SourceSpec):
+    """The source for ``spec``, opened once per process (the nuScenes devkit loads its tables once)."""
+    if spec not in _SOURCES:
+        _SOURCES.clear()                     # one dataset per process at a time
+        _SOURCES[spec] = _new_source(spec)
+    return _SOURCES[spec]
+
+
+def _new_source(spec: SourceSpec):
     if spec.kind == "nuscenes":
         from .sources.nuscenes import NuScenesSource
         return NuScenesSource(spec)
@@ -74,8 +85,17 @@ def open_source(spec: SourceSpec):
     raise ValueError(f"unknown source kind {spec.kind!r}")
 
 
-def _se2_of(T: np.ndarray) -> np.ndarray:
-    return se2(float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 0], T[0, 0])))
+def _planar(T: np.ndarray) -> tuple[float, float, float]:
+    return float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def prev_from_curr_se2(prev: tuple, cur: tuple) -> np.ndarray:
+    """3x3 planar transform taking current-ego (x, y, 1) into the previous ego frame."""
+    x0, y0, a0 = prev
+    x1, y1, a1 = cur
+    c, s = np.cos(a0), np.sin(a0)
+    dx, dy = x1 - x0, y1 - y0
+    return se2(c * dx + s * dy, -s * dx + c * dy, a1 - a0)
 
 
 def decode_image(rec, size: int) -> np.ndarray:
@@ -152,15 +172,15 @@ def build_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, progress: Callab
     for i, fr in enumerate(src.frames(scene)):
         m = measure_sweep(fr.points, fr.sensor_origin[:2], grid, ground_method=cfg.ground,
                           free_missing=cfg.free_missing, mark_ego=cfg.mark_ego)
-        cur = _se2_of(fr.world_from_ego)
-        p = fusion.update(m.measurement, None if prev is None else relative_se2(prev, cur))
+        cur = _planar(fr.world_from_ego)
+        p = fusion.update(m.measurement, None if prev is None else prev_from_curr_se2(prev, cur))
         prev = cur
         ogm[i] = encode_ogm(p)
         poses[i] = fr.world_from_ego
         ts[i] = fr.timestamp_us
         tokens.append(fr.token)
         key[i] = fr.is_keyframe
-        invalid += fr.invalid_points
+        invalid += fr.invalid_points + m.prefilter.n_nonfinite
         if want_map:
             try:
                 maps[i] = src.map_raster(scene, fr.world_from_ego, grid)

@@ -45,9 +45,10 @@ class CameraRecord:
 class Frame:
     """One LiDAR frame.
 
-    ``points`` are in the ego frame of the frame's timestamp, float32 metres, shape (N, 3);
-    ``sensor_origin`` (3,) is the LiDAR origin in that ego frame; ``world_from_ego`` (4, 4) float64.
-    ``invalid_points`` counts NaN / inf points the source dropped.
+    ``points`` are in the ego frame of the frame's timestamp, float32 metres, shape (N, 3); they may
+    hold NaN / inf rows (the builder's pre-filter drops and counts them); ``sensor_origin`` (3,) is the
+    LiDAR origin in that ego frame; ``world_from_ego`` (4, 4) float64. ``invalid_points`` counts
+    NaN / inf points a source dropped itself.
     """
 
     index: int

@@ -152,16 +152,13 @@ class NuScenesSource:
         chain, _ = self._lidar_records(scene)
         for i, sd in enumerate(chain):
             pts = read_pcd_bin(self.root / sd["filename"], scene)
-            xyz = pts[:, :3]
-            finite = np.isfinite(xyz).all(axis=1)
-            n_bad = int((~finite).sum())
-            if n_bad:
-                pts = pts[finite]
             E = self._ego_from_sensor(sd)
-            p_ego = (pts[:, :3].astype(np.float64) @ E[:3, :3].T + E[:3, 3]).astype(np.float32)
+            # float32 transform: NaN/inf rows stay non-finite and are dropped (and counted) by the
+            # builder's pre-filter, so no separate pass over the points is needed here.
+            p_ego = pts[:, :3] @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)
             yield Frame(index=i, timestamp_us=int(sd["timestamp"]), token=sd["token"],
                         world_from_ego=self.world_from_ego(sd), points=p_ego, sensor_origin=E[:3, 3].copy(),
-                        is_keyframe=bool(sd["is_key_frame"]), intensity=pts[:, 3].copy(), invalid_points=n_bad)
+                        is_keyframe=bool(sd["is_key_frame"]), intensity=pts[:, 3])
 
     # ----------------------------------------------------------------- cameras
     def camera_records(self, scene: str) -> dict[str, list[CameraRecord]]:
