@@ -1,0 +1,68 @@
+"""End-to-end build speed: frames per second per core on a synthetic dataroot.
+
+    python benchmarks/build.py [--dataroot DIR --version V] [--json]
+
+Runs ``build_store`` in one process with one Numba thread (so "per core"), after a warm-up build that
+compiles the kernels, twice: OGM only (no cameras, no maps) and with six cameras and maps. Without
+--dataroot a synthetic dataroot of 2 scenes x 10 s is generated first (not timed).
+Targets (issue 4): >= 200 frames/s OGM only, >= 40 frames/s with cameras and maps.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--dataroot", type=Path)
+    p.add_argument("--version", default="v1.0-synth")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    import numba
+    numba.set_num_threads(1)
+    from ogmkit.build import BuildConfig, build_store, open_source
+    from ogmkit.sources.base import SourceSpec
+    from ogmkit.synth.write_nuscenes import SynthConfig, generate
+
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        root = a.dataroot
+        if root is None:
+            root = tmp / "ds"
+            generate(root, SynthConfig(n_scenes=2, seconds=a.seconds, seed=11), workers=2)
+        spec = SourceSpec("nuscenes", str(root), a.version)
+        scenes = open_source(spec).scenes()
+        build_store(spec, tmp / "warm.zarr", BuildConfig(), scenes=scenes[:1])      # compile + devkit load
+        res = {}
+        for label, cfg in (("ogm_only", BuildConfig(cameras=False, maps=False)),
+                           ("with_cameras_maps", BuildConfig(cameras=True, maps=True))):
+            out = tmp / f"{label}.zarr"
+            t0 = time.perf_counter()
+            reports = build_store(spec, out, cfg, scenes=scenes)
+            dt = time.perf_counter() - t0
+            frames = sum(r.frames for r in reports)
+            assert all(r.status == "built" for r in reports), reports
+            size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+            res[f"{label}_frames_per_s"] = round(frames / dt, 1)
+            res[f"{label}_bytes_per_frame"] = round(size / frames)
+        res.update(frames=frames, scenes=len(scenes), numba_threads=numba.get_num_threads(), dataroot=str(root))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:36s} {v}")
+
+
+if __name__ == "__main__":
+    main()
