@@ -227,7 +227,11 @@ class SceneReader:
 
     def __init__(self, root, name: str):
         self.name = name
-        self.group = root[f"scenes/{name}"]
+        try:
+            self.group = root[f"scenes/{name}"]
+        except KeyError:
+            have = sorted(root["scenes"].group_keys()) if "scenes" in root else []
+            raise KeyError(f"scene {name!r} is not in the store (scenes: {', '.join(have) or 'none'})") from None
         self.attrs = dict(self.group.attrs)
         self.grid = GridSpec.from_attr(root.attrs["grid"])
 

@@ -26,3 +26,15 @@ def synth_nuscenes(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synth") / "nuscenes"
     generate(root, SynthConfig(n_scenes=2, seconds=3.0, seed=7, camera_hz=4.0))
     return root
+
+
+@pytest.fixture(scope="session")
+def synth_store(synth_nuscenes, tmp_path_factory) -> Path:
+    """The synthetic dataroot built into a store (cameras and maps included)."""
+    from ogmkit.build import BuildConfig, build_store
+    from ogmkit.sources.base import SourceSpec
+
+    out = tmp_path_factory.mktemp("store") / "data.zarr"
+    reports = build_store(SourceSpec("nuscenes", str(synth_nuscenes), "v1.0-synth"), out, BuildConfig())
+    assert [r.status for r in reports] == ["built", "built"], reports
+    return out

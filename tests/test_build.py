@@ -30,11 +30,8 @@ def flat(s: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def store(synth_nuscenes, tmp_path_factory):
-    out = tmp_path_factory.mktemp("store") / "data.zarr"
-    reports = build_store(SourceSpec("nuscenes", str(synth_nuscenes), VERSION), out, BuildConfig())
-    assert [r.status for r in reports] == ["built", "built"], reports
-    return out
+def store(synth_store):
+    return synth_store
 
 
 def read_all(path: Path) -> dict:
