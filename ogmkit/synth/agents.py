@@ -137,7 +137,13 @@ def _random_route(world: World, rng, start_lane: int, length: float) -> list[int
 
 def simulate(world: World, seed: int, seconds: float, n_vehicles_per_km: float = 28.0,
              n_pedestrians: int = 45, radius: float = 220.0) -> Agents:
-    """Simulate one scene in ``world`` for ``seconds``; deterministic for (world, seed)."""
+    """Simulate one scene in ``world`` for ``seconds``; deterministic for (world, seed).
+
+    Routes and pedestrian paths are planned for a fixed horizon (60 s, or the next multiple of 60 s
+    for longer scenes), so every random draw is independent of ``seconds``: a short scene is exactly
+    the beginning of a longer one with the same seed.
+    """
+    plan_s = 60.0 * max(1, int(np.ceil(seconds / 60.0)))
     rng = np.random.default_rng(stable_seed("agents", world.cfg.location, world.cfg.seed, seed))
     cfg = world.cfg
     centre = np.array([cfg.size_m / 2, cfg.size_m / 2])
@@ -148,7 +154,7 @@ def simulate(world: World, seed: int, seconds: float, n_vehicles_per_km: float =
     ego_lane = int(rng.choice(near))
     ego_len = world.lanes[ego_lane].s[-1]
     ego_s0 = float(max(0.0, ego_len - rng.uniform(20, 60)))
-    horizon_m = 16.0 * (seconds + 5) + 60
+    horizon_m = 16.0 * (plan_s + 5) + 60
     ego_v0 = rng.uniform(7.0, 11.0)
     routes, s_pos, v, v0 = [], [], [], []
     kind, cls, size, color = [], [], [], []
@@ -193,7 +199,7 @@ def simulate(world: World, seed: int, seconds: float, n_vehicles_per_km: float =
     parked = world.parking_spots(rng, ego_xy0, 150.0)
     parked = [p for p in parked if np.hypot(p[0] - ego_xy0[0], p[1] - ego_xy0[1]) > 6.0]
     # Pedestrians.
-    peds = _pedestrian_paths(world, rng, ego_xy0, n_pedestrians, seconds + 1.0)
+    peds = _pedestrian_paths(world, rng, ego_xy0, n_pedestrians, plan_s + 1.0)
 
     n_steps = int(round((seconds + 0.5) / STORE_DT)) + 1
     sub = int(round(STORE_DT / SIM_DT))
