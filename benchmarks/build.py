@@ -6,6 +6,8 @@ Runs ``build_store`` in one process with one Numba thread (so "per core"), after
 compiles the kernels, twice: OGM only (no cameras, no maps) and with six cameras and maps. Without
 --dataroot a synthetic dataroot of 2 scenes x 10 s is generated first (not timed).
 Targets (issue 4): >= 200 frames/s OGM only, >= 40 frames/s with cameras and maps.
+Waymo: a synthetic Waymo v2 segment (64 x 2650 range images, 10 Hz) is generated (not timed) and built
+OGM only (`waymo_frames_per_s`); skip with --no-waymo.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ def main(argv=None):
     p.add_argument("--version", default="v1.0-synth")
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--no-waymo", action="store_true")
     a = p.parse_args(argv)
     import numba
     numba.set_num_threads(1)
@@ -55,6 +58,19 @@ def main(argv=None):
             res[f"{label}_frames_per_s"] = round(frames / dt, 1)
             res[f"{label}_bytes_per_frame"] = round(size / frames)
         res.update(frames=frames, scenes=len(scenes), numba_threads=numba.get_num_threads(), dataroot=str(root))
+        if not a.no_waymo:
+            from ogmkit.synth.write_waymo import WaymoSynthConfig, generate_waymo
+            wroot = tmp / "waymo"
+            generate_waymo(wroot, config=WaymoSynthConfig.from_nuscenes(
+                SynthConfig(n_scenes=1, seconds=a.seconds, seed=11, cameras=False)))
+            wspec = SourceSpec("waymo", str(wroot), "training")
+            wscenes = open_source(wspec).scenes()
+            build_store(wspec, tmp / "wwarm.zarr", BuildConfig(cameras=False, maps=False), scenes=wscenes)
+            t0 = time.perf_counter()
+            reports = build_store(wspec, tmp / "waymo.zarr", BuildConfig(cameras=False, maps=False), scenes=wscenes)
+            dt = time.perf_counter() - t0
+            res["waymo_frames_per_s"] = round(sum(r.frames for r in reports) / dt, 1)
+            res["waymo_frames"] = sum(r.frames for r in reports)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if a.json:

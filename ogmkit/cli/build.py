@@ -120,3 +120,27 @@ def nuscenes(
     """Build a store from a nuScenes dataroot. Complete scenes are skipped: rerun to resume."""
     run_build("nuscenes", dataroot, version, out, split, scenes, cells, resolution, fusion, ground, free_missing,
               cameras, maps, workers, executor, scheduler, overwrite)
+
+
+@app.command("waymo")
+def waymo(
+    dataroot: Annotated[Path, typer.Option(help="Waymo v2 root: holds <split>/<component>/<segment>.parquet.")],
+    out: Annotated[Path, typer.Option(help="Zarr store to write or resume.")],
+    split: Annotated[str, typer.Option(help="Split folder: training, validation, testing (\"\" if dataroot is the split).")] = "training",
+    segments: Annotated[Optional[list[str]], typer.Option("--segment", help="Segment context names (repeatable).")] = None,
+    scene_list: Annotated[Optional[str], typer.Option("--scene-list", help="A file of segment names.")] = None,
+    cells: Annotated[int, typer.Option(help="Grid cells per side.")] = 128,
+    resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 1.0 / 3.0,
+    fusion: Annotated[Fusion, typer.Option(help="Fusion model.")] = Fusion.ds,
+    ground: Annotated[Ground, typer.Option(help="Ground segmentation method.")] = Ground.radial,
+    free_missing: Annotated[bool, typer.Option(help="Directions without a return are free to the border.")] = False,
+    cameras: Annotated[bool, typer.Option("--cameras/--no-cameras", help="Store the five cameras (224 x 224).")] = True,
+    maps: Annotated[bool, typer.Option("--maps/--no-maps", help="Store map rasters where the data has them.")] = True,
+    workers: Annotated[int, typer.Option(min=1, help="Local worker processes.")] = 1,
+    executor: Annotated[ExecutorKind, typer.Option(help="local processes or a Dask cluster.")] = ExecutorKind.local,
+    scheduler: Annotated[Optional[str], typer.Option(help="Dask scheduler address (with --executor dask).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Discard what the store holds and rebuild.")] = False,
+):
+    """Build a store from Waymo Open Dataset v2 Parquet (pyarrow only). Scenes are segments."""
+    run_build("waymo", dataroot, split, out, scene_list, segments, cells, resolution, fusion, ground, free_missing,
+              cameras, maps, workers, executor, scheduler, overwrite)
