@@ -155,7 +155,8 @@ class NuScenesSource:
             E = self._ego_from_sensor(sd)
             # float32 transform: NaN/inf rows stay non-finite and are dropped (and counted) by the
             # builder's pre-filter, so no separate pass over the points is needed here.
-            p_ego = pts[:, :3] @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)
+            with np.errstate(invalid="ignore"):
+                p_ego = pts[:, :3] @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)
             yield Frame(index=i, timestamp_us=int(sd["timestamp"]), token=sd["token"],
                         world_from_ego=self.world_from_ego(sd), points=p_ego, sensor_origin=E[:3, 3].copy(),
                         is_keyframe=bool(sd["is_key_frame"]), intensity=pts[:, 3])
