@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-EXTRAS ?= nuscenes,ground,viz,dist,dev
+EXTRAS ?= nuscenes,waymo,ground,viz,dist,dev
 DEMO_DIR ?= demo_out
 
 .PHONY: install demo test test-slow bench clean

@@ -6,6 +6,7 @@ import importlib
 EXTRA_OF = {
     "nuscenes": "nuscenes",
     "open3d": "ground",
+    "pyarrow": "waymo",
     "matplotlib": "viz",
     "imageio": "viz",
     "dask": "dist",

@@ -51,9 +51,11 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
+from .._optional import optional_import
+
+pa = optional_import("pyarrow")              # the `waymo` extra: Waymo v2 is plain Parquet
+pc = optional_import("pyarrow.compute")
+pq = optional_import("pyarrow.parquet")
 
 from .base import CameraRecord, Frame, SceneInfo, SourceError, SourceSpec
 

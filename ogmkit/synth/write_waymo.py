@@ -47,8 +47,10 @@ from io import BytesIO
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
+from .._optional import optional_import
+
+pa = optional_import("pyarrow")              # the `waymo` extra
+pq = optional_import("pyarrow.parquet")
 
 from .agents import KIND_EGO, KIND_PEDESTRIAN
 from .raycast import HIT_GROUND, HIT_NONE, build_buckets, cast_rays
