@@ -36,7 +36,7 @@ SCHEMA_VERSION = 1
 OGM_SCALE = 1.0 / 254.0        #: stored uint8 q decodes to p = q / 254 (127 -> 0.5 exactly)
 MAP_LAYERS = ("drivable_area", "stop_line", "ped_crossing")
 CAMERA_SIZE = 224
-FRAMES_PER_CHUNK = 32          #: time chunk: windows of 20-35 frames touch at most 2 chunks
+FRAMES_PER_CHUNK = 32          #: time chunk: up to 33 contiguous frames touch at most 2 chunks (a 5 + 15 window at stride 2 at most 3)
 
 
 @dataclass(frozen=True)

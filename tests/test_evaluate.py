@@ -1,0 +1,167 @@
+"""lopr_models.evaluate and ``lopr eval``: the Table 2 layout on the synthetic store."""
+from __future__ import annotations
+
+import csv
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from lopr_models import metrics as M
+from lopr_models.cli import app
+from lopr_models.data import OGMSequenceDataset
+from lopr_models.evaluate import evaluate, measure_memory, measure_speed, write_results
+from lopr_models.models import Predictor
+from lopr_models.registry import create_model, save_checkpoint
+
+runner = CliRunner()
+
+
+@dataclass(frozen=True)
+class _NoisyConfig:
+    scale: float = 0.2
+
+
+class _Noisy(Predictor):
+    """Stochastic: sample k is the last frame plus uniform noise of width k * scale, so sample 0 is the
+    fixed-frame forecast and best of K must pick it (not registered; passed as a (label, model) pair)."""
+
+    @property
+    def is_stochastic(self) -> bool:
+        return True
+
+    def _predict(self, observed, horizon, num_samples, conditioning, generator):
+        b, _, h, w = observed.shape
+        last = observed[:, -1][:, None, None].expand(b, num_samples, horizon, h, w)
+        eps = torch.rand(last.shape, generator=generator, device=observed.device) - 0.5
+        width = self.config.scale * torch.arange(num_samples, dtype=last.dtype).view(1, -1, 1, 1, 1)
+        return (last + width * eps).clamp(0, 1)
+
+
+def _flat(output: str) -> str:
+    """CLI output without rich's box drawing and line wrapping."""
+    return re.sub(r"[\s│╭╮╰╯─]+", " ", output)
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def test_lopr_eval_fixed_frame(synth_store, tmp_path):
+    ckpt = save_checkpoint(create_model("fixed_frame"), tmp_path / "ckpt-ff")
+    out = tmp_path / "results"
+    res = runner.invoke(app, ["eval", "--data", str(synth_store), "--split", "train",
+                              "--models", f"fixed_frame,{ckpt}", "--horizons", "15,30", "--samples", "10",
+                              "--out", str(out), "--gifs", "1", "--speed-runs", "3", "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    md = (out / "results.md").read_text()
+    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+    head = _cells(lines[0])
+    assert head == ["Model", "K", "IS 5→15", "IS 5→30", "Hz", "Memory (MB)", "MSE 5→15", "SSIM 5→15", "F1 5→15"]
+    rows = [_cells(ln) for ln in lines[2:]]
+    assert [r[0] for r in rows] == ["fixed_frame", "fixed_frame:ckpt-ff"]
+    for r in rows:
+        assert r[1] == "1"                                   # deterministic: one sample
+        m = re.fullmatch(r"([0-9.]+) ± ([0-9.]+)", r[2])
+        assert m and float(m.group(1)) > 0 and math.isfinite(float(m.group(2)))
+        assert r[3].startswith("n/a")                        # 5 -> 30 needs 69 frames, the scenes have 60
+        assert float(r[4]) > 0 and float(r[5]) > 0
+        for cell in r[6:]:
+            assert re.fullmatch(r"[0-9.]+ ± [0-9.]+", cell), cell
+    assert rows[0][2] == rows[1][2]                           # the checkpoint is the same model
+    assert "no window of 5 + 30 frames at 10 Hz" in md
+
+    with open(out / "results.csv") as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 2
+    for col in ("model", "K", "hz", "memory_mb", "n_5_15", "is_5_15_mean", "is_5_15_sem", "mse_5_15_mean",
+                "ssim_5_15_mean", "f1_5_15_mean", "n_5_30", "is_5_30_mean", "note_5_30"):
+        assert col in table[0]
+    r = table[0]
+    assert r["model"] == "fixed_frame" and r["K"] == "1" and r["n_5_15"] == "22" and r["n_5_30"] == "0"
+    for col in ("hz", "memory_mb", "is_5_15_mean", "is_5_15_sem", "mse_5_15_mean", "ssim_5_15_mean", "f1_5_15_mean"):
+        assert math.isfinite(float(r[col])), col
+    assert float(r["is_5_15_mean"]) > 0 and 0 < float(r["ssim_5_15_mean"]) <= 1
+    assert r["is_5_30_mean"] == "" and "no window" in r["note_5_30"]
+    gifs = sorted((out / "gifs").glob("*.gif"))
+    assert len(gifs) == 2 and all(g.stat().st_size > 1000 for g in gifs)
+    assert (out / "results.json").is_file()
+
+
+def test_values_match_direct_computation(synth_store, tmp_path):
+    """Fixed frame IS / MSE of the harness = the metrics applied by hand to the same windows."""
+    model = create_model("fixed_frame")
+    res = evaluate(synth_store, "train", [("ff", model)], horizons=(15,), max_sequences=3, samples=10)
+    hm = res[0].horizons[15]
+    assert hm.n_sequences == 3 and res[0].samples == 1
+    ds = OGMSequenceDataset(synth_store, split="train", future=15)
+    idx = np.unique(np.linspace(0, len(ds) - 1, 3).round().astype(int))
+    per_seq, per_mse = [], []
+    for i in idx:
+        x = ds[int(i)]["ogm"].numpy()
+        pred = np.repeat(x[4:5], 15, axis=0)
+        per_seq.append(M.image_similarity(pred, x[5:]).mean())
+        per_mse.append(M.mse(pred, x[5:]).mean())
+    mean, sem = M.summarize(np.array(per_seq))
+    assert hm.is_mean == pytest.approx(mean) and hm.is_sem == pytest.approx(sem)
+    assert hm.mse_mean == pytest.approx(np.mean(per_mse))
+    assert len(hm.is_curve_mean) == 15
+
+
+def test_stochastic_best_of_k(synth_store, tmp_path):
+    noisy = _Noisy(_NoisyConfig())
+    res = evaluate(synth_store, "train", [("noisy", noisy)], horizons=(15, 30), samples=4, max_sequences=4, gifs=1,
+                   out=tmp_path, speed_runs=2)
+    r = res[0]
+    assert r.samples == 4 and r.stochastic
+    assert r.horizons[15].n_sequences == 4 and r.horizons[30].n_sequences == 0 and r.horizons[30].note
+    # the same by hand: one batch of the 4 windows, the same generator seed
+    ds = OGMSequenceDataset(synth_store, split="train", future=15)
+    idx = np.unique(np.linspace(0, len(ds) - 1, 4).round().astype(int))
+    x = torch.stack([ds[int(i)]["ogm"] for i in idx])
+    pred = noisy.predict(x[:, :5], 15, 4, generator=torch.Generator().manual_seed(0)).numpy()
+    is_bkt = M.image_similarity(pred, x[:, None, 5:].numpy())
+    best, choice = M.best_of_k(is_bkt)
+    assert r.horizons[15].is_mean == pytest.approx(best.mean(axis=1).mean())
+    assert (best.mean(axis=1) <= is_bkt.mean(axis=2).min(axis=1) + 1e-12).all()
+    chosen = pred[np.arange(4), choice]
+    assert r.horizons[15].mse_mean == pytest.approx(M.mse(chosen, x[:, 5:].numpy()).mean())
+    assert len(r.gifs) == 1
+    paths = write_results(res, tmp_path, [15, 30], meta=dict(store="s", split="train"))
+    assert "| noisy | 4 |" in paths["md"].read_text()
+
+
+def test_speed_and_memory():
+    model = create_model("fixed_frame")
+    x = torch.rand(1, 5, 64, 64)
+    s = measure_speed(model, x, horizon=15, runs=3, warmup=1, warmup_s=0.0)
+    assert s["hz"] > 0 and s["runs"] == 3
+    m = measure_memory(model, x, horizon=15)
+    if math.isfinite(m["memory_mb"]):
+        # at least the input; the (15, 64, 64) float32 output is 0.23 MiB
+        assert m["memory_mb"] >= x.numel() * 4 / 2**20
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--models", "no_such_model"], "unknown model 'no_such_model'"),
+    (["--split", "nope"], "unknown split 'nope'"),
+    (["--split", "val"], "names none"),
+    (["--horizons", "15,x"], "comma-separated integers"),
+])
+def test_lopr_eval_errors(synth_store, tmp_path, args, message):
+    base = {"--data": str(synth_store), "--split": "train", "--models": "fixed_frame", "--out": str(tmp_path)}
+    for k, v in zip(args[::2], args[1::2]):
+        base[k] = v
+    res = runner.invoke(app, ["eval", *[x for kv in base.items() for x in kv], "--gifs", "0"])
+    assert res.exit_code == 2, res.output
+    assert message in _flat(res.output), res.output
+
+
+def test_lopr_eval_bad_store(tmp_path):
+    res = runner.invoke(app, ["eval", "--data", str(tmp_path / "missing.zarr"), "--models", "fixed_frame",
+                              "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "not a Zarr store" in _flat(res.output)
