@@ -117,3 +117,13 @@ def eval_(
 
 if __name__ == "__main__":
     app()
+
+
+# Training, encoding and prediction commands (their modules import torch lazily per command).
+from .cli_lopr import predict as _predict, train_lopr as _train_lopr  # noqa: E402
+from .cli_train import encode as _encode, train_app as _train_app  # noqa: E402
+
+_train_app.command("lopr")(_train_lopr)
+app.add_typer(_train_app, name="train")
+app.command("encode")(_encode)
+app.command("predict")(_predict)

@@ -1,0 +1,256 @@
+"""Speed and memory of LOPR forecasts: one 15-frame prediction from 5 observed frames at batch 1.
+
+    python benchmarks/predict.py [--json] [--threads 2] [--vaegan paper|tiny|CKPT] [--runs 5]
+                                 [--device auto|cpu|cuda] [--max-seconds 60]
+
+What is timed (``time.perf_counter``, CUDA synchronised, inside ``torch.inference_mode``): one call
+``model.predict(observed, horizon=15, num_samples=K, conditioning={"location": one-hot},
+generator=g)`` on ``observed`` of shape (1, 5, 128, 128), i.e. the whole OGM -> OGM forecast:
+argument checks, the VAE-GAN encoder on the 5 observed frames (posterior means), the latent
+roll-out of 15 steps (posterior on the context, prior + decoder per step, K samples in one batch),
+and the VAE-GAN decoder on the 15 * K predicted latents. Hz = forecasts per second = 1 / median
+wall time over the timed runs (after one warm-up run; runs stop early once a case has used
+``--max-seconds``). Cases:
+
+* ``deterministic``: ``lopr_deterministic``, K = 1;
+* ``stochastic``: ``lopr``, K = 1, key/value cache on; ``stochastic_nocache``: the same with
+  ``model.kv_cache = False`` (the whole sequence recomputed at every step; identical outputs);
+* ``stochastic_10_samples``: ``lopr``, K = 10 in one batch.
+
+The same cases are also timed on the latent roll-out alone (``*_latent_hz``: ``model.rollout`` on
+normalised latents, no VAE-GAN), since that is the only part the cache changes: ``cache_speedup``
+is ``stochastic_latent_hz / stochastic_latent_nocache_hz``; ``cache_speedup_end_to_end`` is the
+ratio of the whole forecasts. ``codec_seconds`` is the VAE-GAN's share (encode 5 + decode 15).
+
+Memory (MiB): on CUDA ``torch.cuda.max_memory_allocated`` during one stochastic K = 1 forecast
+after ``reset_peak_memory_stats`` (weights, input, activations, output); on the CPU the
+parameters + buffers + input plus the peak growth of the resident set size during one forecast
+(:func:`lopr_models.evaluate.measure_memory`). ``peak_memory_10_samples_mb`` is the same for K = 10.
+
+Models are paper size (``LOPRConfig()``: 3 x 6 layers, 6 heads, d_model 264, about 15.5 M
+parameters) with random weights: speed does not depend on the values. The VAE-GAN is the paper-size
+one (``--vaegan paper``, 44.9 M parameters in the encoder + decoder), the tiny one of
+``configs/vaegan_tiny.json`` (``--vaegan tiny``), or a trained checkpoint. The CPU runs use
+``torch.set_num_threads(--threads)`` (2 by default); CUDA is measured too when available.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def vaegan_config(spec: str):
+    from lopr_models import registry as R
+    from lopr_models.models.vaegan import VAEGANConfig
+    from lopr_models.train import load_vaegan_config
+
+    if spec == "paper":
+        return VAEGANConfig(), None
+    if spec == "tiny":
+        return load_vaegan_config(REPO / "configs" / "vaegan_tiny.json")[0], None
+    from lopr_models.encode import load_vaegan
+    model, path = load_vaegan(spec)
+    return model.config, model
+
+
+def build(stochastic: bool, vae_cfg, vae_model, device):
+    from lopr_models import registry as R
+    from lopr_models.models import lopr as _lopr  # noqa: F401  (registers the LOPR models)
+    from lopr_models.models.lopr import LOPRConfig
+
+    torch.manual_seed(0)
+    name = "lopr" if stochastic else "lopr_deterministic"
+    model = R.create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg))
+    with torch.no_grad():                      # a moving roll-out (the head is zero-initialised)
+        model.out_head.weight.normal_(0, 0.02)
+    if vae_model is not None:
+        model.load_vaegan_weights(vae_model)
+    return model.to(device).eval()
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_call(fn, device, runs: int, max_seconds: float) -> dict:
+    with torch.inference_mode():
+        t0 = time.perf_counter()
+        fn()                                   # warm-up
+        _sync(device)
+        warm = time.perf_counter() - t0
+        times = []
+        spent = 0.0
+        for _ in range(max(1, runs)):
+            t0 = time.perf_counter()
+            fn()
+            _sync(device)
+            dt = time.perf_counter() - t0
+            times.append(dt)
+            spent += dt
+            if spent > max_seconds:
+                break
+    sec = statistics.median(times)
+    return {"hz": 1.0 / sec, "seconds": sec, "runs": len(times), "warmup_seconds": warm}
+
+
+def memory_mb(model, obs, k: int, cond, device) -> float:
+    from lopr_models.evaluate import _cpu_peak_growth
+
+    g = torch.Generator(device=device).manual_seed(0)
+    with torch.inference_mode():
+        model.predict(obs, 15, k, conditioning=cond, generator=g)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+            torch.cuda.reset_peak_memory_stats(device)
+            out = model.predict(obs, 15, k, conditioning=cond, generator=g)
+            torch.cuda.synchronize(device)
+            del out
+            return torch.cuda.max_memory_allocated(device) / 2 ** 20
+        static = sum(t.numel() * t.element_size() for t in list(model.parameters()) + list(model.buffers()))
+        static += obs.numel() * obs.element_size()
+        growth = _cpu_peak_growth(lambda: model.predict(obs, 15, k, conditioning=cond, generator=g))
+    return math.nan if growth is None else (static + growth) / 2 ** 20
+
+
+def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
+    stoch = build(True, vae_cfg, vae_model, device)
+    det = build(False, vae_cfg, vae_model, device)
+    g = torch.Generator(device=device)
+    obs = torch.rand(1, 5, 128, 128, generator=torch.Generator().manual_seed(0)).to(device)
+    cond = {"location": torch.eye(12)[[0]].to(device)}
+    with torch.inference_mode():
+        z_obs = stoch.normalize(stoch.encode_observed(obs))
+    res: dict = {"device": str(device), "parameters": stoch.parameter_counts(),
+                 "deterministic_parameters": det.parameter_counts()["predictor"]}
+    if device.type == "cpu":
+        res["threads"] = torch.get_num_threads()
+    else:
+        res["gpu"] = torch.cuda.get_device_name(device)
+
+    def forecast(model, k, cache=True):
+        def fn():
+            model.kv_cache = cache
+            g.manual_seed(0)
+            model.predict(obs, 15, k, conditioning=cond, generator=g)
+        return fn
+
+    def latent(model, k, cache=True):
+        zk = z_obs.repeat_interleave(k, 0)
+        loc = cond["location"].repeat_interleave(k, 0)
+
+        def fn():
+            g.manual_seed(0)
+            model.rollout(zk, 15, loc, generator=g, use_cache=cache)
+        return fn
+
+    def codec():
+        with torch.inference_mode():
+            z = stoch.encode_observed(obs)
+            stoch.decode_latents(z[:, -1:].expand(1, 15, *z.shape[2:]).contiguous())
+
+    cases = [
+        ("deterministic", forecast(det, 1)),
+        ("stochastic", forecast(stoch, 1)),
+        ("stochastic_nocache", forecast(stoch, 1, cache=False)),
+        ("stochastic_10_samples", forecast(stoch, 10)),
+        ("deterministic_latent", latent(det, 1)),
+        ("stochastic_latent", latent(stoch, 1)),
+        ("stochastic_latent_nocache", latent(stoch, 1, cache=False)),
+        ("stochastic_10_samples_latent", latent(stoch, 10)),
+        ("stochastic_10_samples_latent_nocache", latent(stoch, 10, cache=False)),
+    ]
+    for name, fn in cases:
+        t = time_call(fn, device, args.runs, args.max_seconds)
+        res[f"{name}_hz"] = t["hz"]
+        res[f"{name}_runs"] = t["runs"]
+        say(f"  {device.type}: {name:38s} {t['hz']:9.2f} Hz  ({t['seconds'] * 1000:8.1f} ms, {t['runs']} runs)")
+    stoch.kv_cache = True
+    res["codec_seconds"] = time_call(codec, device, args.runs, args.max_seconds)["seconds"]
+    res["cache_speedup"] = res["stochastic_latent_hz"] / res["stochastic_latent_nocache_hz"]
+    res["cache_speedup_10_samples"] = res["stochastic_10_samples_latent_hz"] / res["stochastic_10_samples_latent_nocache_hz"]
+    res["cache_speedup_end_to_end"] = res["stochastic_hz"] / res["stochastic_nocache_hz"]
+    res["peak_memory_mb"] = memory_mb(stoch, obs, 1, cond, device)
+    res["peak_memory_10_samples_mb"] = memory_mb(stoch, obs, 10, cond, device)
+    say(f"  {device.type}: VAE-GAN share (encode 5 + decode 15): {res['codec_seconds'] * 1000:.1f} ms; cache speed-up "
+        f"{res['cache_speedup']:.2f}x (latent roll-out, K=1), {res['cache_speedup_10_samples']:.2f}x (K=10), "
+        f"{res['cache_speedup_end_to_end']:.2f}x end to end; peak memory {res['peak_memory_mb']:.1f} MiB (K=1), "
+        f"{res['peak_memory_10_samples_mb']:.1f} MiB (K=10)")
+    return res
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object (and nothing else on stdout)")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ap.add_argument("--vaegan", default="paper", help="paper | tiny | a VAE-GAN checkpoint directory")
+    ap.add_argument("--runs", type=int, default=5, help="timed runs per case (after one warm-up)")
+    ap.add_argument("--max-seconds", type=float, default=30.0, help="stop a case's runs after this much time")
+    ap.add_argument("--device", default="auto", help="auto (CPU, and CUDA when available) | cpu | cuda")
+    args = ap.parse_args(argv)
+    say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
+    torch.set_num_threads(args.threads)
+    vae_cfg, vae_model = vaegan_config(args.vaegan)
+    devices = []
+    if args.device in ("auto", "cpu"):
+        devices.append(torch.device("cpu"))
+    if args.device in ("auto", "cuda") and torch.cuda.is_available():
+        devices.append(torch.device("cuda"))
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: CUDA is not available")
+    say(f"LOPR forecast benchmark: 5 observed -> 15 predicted frames, batch 1, VAE-GAN {args.vaegan}; "
+        f"torch {torch.__version__}, CPU {cpu_name()} ({args.threads} threads)")
+    results = {}
+    for dev in devices:
+        results[dev.type] = bench_device(dev, args, vae_cfg, vae_model, say)
+    primary = results.get("cuda") or results["cpu"]
+    keys = ["deterministic_hz", "stochastic_hz", "stochastic_nocache_hz", "cache_speedup", "stochastic_10_samples_hz",
+            "peak_memory_mb", "peak_memory_10_samples_mb", "deterministic_latent_hz", "stochastic_latent_hz",
+            "stochastic_latent_nocache_hz", "stochastic_10_samples_latent_hz", "cache_speedup_10_samples",
+            "cache_speedup_end_to_end", "codec_seconds"]
+    cpu = results["cpu"] if "cpu" in results else None
+    goals = {}
+    if cpu is not None:
+        goals["cpu_cache_speedup_ge_3"] = cpu["cache_speedup"] >= 3
+        goals["cpu_stochastic_ge_5hz"] = cpu["stochastic_hz"] >= 5
+        goals["cpu_stochastic_latent_ge_5hz"] = cpu["stochastic_latent_hz"] >= 5
+    if "cuda" in results:
+        goals["cuda_stochastic_ge_100hz"] = results["cuda"]["stochastic_hz"] >= 100
+    out = {"device": primary["device"], **{k: primary[k] for k in keys},
+           "vaegan": args.vaegan, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
+           "parameters": primary["parameters"], "goals": goals, "results": results,
+           "timed": "model.predict(observed (1, 5, 128, 128), horizon=15, num_samples=K) inside inference_mode: "
+                    "VAE-GAN encode of 5 frames + latent roll-out + VAE-GAN decode of 15 * K frames; "
+                    "*_latent_hz: model.rollout on latents only; Hz = 1 / median wall time"}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        say("goals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in goals.items()))
+    return out
+
+
+if __name__ == "__main__":
+    main()

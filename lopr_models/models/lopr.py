@@ -1,0 +1,641 @@
+"""LOPR: the stochastic latent transformer predictor (Lange et al., "LOPR: Latent Occupancy
+PRediction using Generative Models"; "Self-supervised Multi-future Occupancy Forecasting for
+Autonomous Driving").
+
+Registered as ``"lopr"`` (stochastic) and ``"lopr_deterministic"`` (no ``s_t``). Both are full
+:class:`~lopr_models.models.base.Predictor` s: OGM observations in, ``K`` OGM futures out::
+
+    model = create_model("lopr")                      # paper size (embeds a paper-size VAE-GAN)
+    out = model.predict(observed, horizon=15, num_samples=10, generator=g,
+                        conditioning={"location": one_hot})     # (B, K, 15, H, W)
+
+Pipeline of one forecast:
+
+1. the observed frames are encoded by the *embedded* VAE-GAN encoder, keeping the posterior mean
+   ``mu`` (``(C, S, S)`` = 64 x 4 x 4 at paper size), normalised per channel with the buffers
+   ``latent_shift`` / ``latent_scale`` (set by the trainer from the training latents);
+2. each latent is cut into ``k = patch_grid ** 2`` (4) spatial patches of ``C x S/2 x S/2`` and
+   flattened into tokens of ``C * S * S / k`` (256) numbers, projected to ``d_model``, plus a learned
+   patch embedding and a sinusoidal encoding of the frame index;
+3. two conditioning tokens (a one-hot location code and a one-hot augmentation code, each through
+   a linear map, plus a learned type embedding) are prepended to every sequence;
+4. three causal transformers (pre-LayerNorm, block-causal over frames: the ``k`` tokens of a frame
+   see each other and every earlier frame):
+
+   * the posterior ``Q_phi``: reads ``z_<=t``, outputs mean and std of ``s_t`` (one ``s_dim`` vector
+     per patch token);
+   * the learned prior ``Q_gamma``: reads ``z_<t``, outputs mean and std of ``s_t``;
+   * the deterministic decoder ``P_theta``: its input for step ``t`` is the token of ``z_{t-1}``
+     plus a linear map of ``s_t`` (same patch), so with causal attention it predicts ``z_t`` from
+     ``z_<t`` and ``s_<=t``; the output head gives the change ``z_t - z_{t-1}`` (``residual``, zero-
+     initialised: an untrained model repeats the last latent, i.e. starts as the fixed-frame
+     baseline in latent space) or ``z_t`` itself;
+
+5. roll-out: on the observed frames ``s_t`` is sampled from the posterior (which can see them), on
+   future frames from the prior; each prediction is fed back to the prior and to ``P_theta``. The
+   ``K`` samples run as one batch of ``B * K`` sequences. A key/value cache keeps every layer's
+   keys and values, so a new step runs only the new frame's ``k`` tokens (``kv_cache=False``
+   recomputes the whole sequence at every step: same numbers, for checks and the benchmark);
+6. sliding-window extrapolation: a window holds at most ``observed + future`` frames (the training
+   length, the largest frame index the positional encoding saw). When the horizon needs more, the
+   last ``extrapolation_context`` frames (default ``observed``) - predictions by then - become the
+   observations of a new window (caches rebuilt), and so on: 5 -> 30 with a model trained on
+   5 -> 15 is two windows of 15 predicted frames;
+7. the predicted latents are de-normalised and decoded frame by frame with the VAE-GAN decoder.
+
+Model width: the paper's tokens have 256 numbers and its transformers 6 layers and 6 heads; 256 is
+not divisible by 6, so tokens are *projected* to ``d_model = 264`` (6 heads of 44) and back. With
+``d_ff = 4 * d_model`` the three transformers (6 layers each) and the projections hold about 15.6 M
+parameters (``count_parameters``; the VAE-GAN's encoder and decoder, 44.9 M at paper size, come on
+top and are frozen). The deterministic variant has only ``P_theta`` (5.2 M).
+
+Conditioning: ``conditioning["location"]`` ``(B, n_locations)`` one-hot over
+:data:`lopr_models.data.LOCATIONS` (missing: a zero vector, "unknown"), and
+``conditioning["augmentation"]`` ``(B, 16)`` one-hot augmentation code (missing: identity). The
+evaluation harness passes ``location`` because the model lists it in ``conditioning_keys``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..registry import register_model
+from .base import Predictor
+from .vaegan import VAEGAN, VAEGANConfig
+
+__all__ = ["LOPRConfig", "LOPR", "KVCache", "CausalTransformer", "TokenEmbedding", "sinusoidal_encoding",
+           "count_parameters"]
+
+
+@dataclass(frozen=True)
+class LOPRConfig:
+    """Architecture of LOPR (paper defaults). The latent shape comes from the nested VAE-GAN config."""
+
+    #: False: the deterministic variant (no ``s_t``, no prior / posterior networks).
+    stochastic: bool = True
+    #: training window: ``observed`` context frames + ``future`` predicted frames (10 Hz). A window
+    #: never exceeds ``observed + future`` frames at prediction time (see sliding windows).
+    observed: int = 5
+    future: int = 15
+    #: frames carried into the next window when extrapolating; 0: ``observed``.
+    extrapolation_context: int = 0
+    #: patches per side: ``k = patch_grid ** 2`` tokens per latent frame.
+    patch_grid: int = 2
+    d_model: int = 264
+    n_heads: int = 6
+    n_layers: int = 6              #: layers of the decoder P_theta
+    n_layers_prior: int = 6        #: layers of the learned prior Q_gamma
+    n_layers_posterior: int = 6    #: layers of the posterior Q_phi
+    d_ff: int = 1056
+    dropout: float = 0.1
+    #: size of ``s_t`` per patch token (``k * s_dim`` numbers per frame).
+    s_dim: int = 64
+    #: std = softplus(raw) + min_std for the prior and posterior Gaussians.
+    min_std: float = 1e-4
+    #: the decoder predicts ``z_t - z_{t-1}`` (head initialised to zero) instead of ``z_t``.
+    residual: bool = True
+    use_location: bool = True
+    use_augmentation: bool = True
+    num_locations: int = 12
+    num_augmentations: int = 16
+    #: frames per VAE-GAN decoder call at prediction time.
+    decode_batch: int = 64
+    #: the embedded VAE-GAN (encoder + decoder weights are part of the LOPR checkpoint).
+    vaegan: VAEGANConfig = field(default_factory=VAEGANConfig)
+
+    def __post_init__(self):
+        if isinstance(self.vaegan, dict):
+            from ..registry import config_from_dict
+            object.__setattr__(self, "vaegan", config_from_dict(VAEGANConfig, self.vaegan))
+        if not isinstance(self.vaegan, VAEGANConfig):
+            raise TypeError(f"vaegan must be a VAEGANConfig, got {type(self.vaegan).__name__}")
+        for name in ("observed", "future", "patch_grid", "d_model", "n_heads", "n_layers", "d_ff", "s_dim",
+                     "decode_batch"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.stochastic and (self.n_layers_prior < 1 or self.n_layers_posterior < 1):
+            raise ValueError("the stochastic model needs n_layers_prior >= 1 and n_layers_posterior >= 1")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model {self.d_model} must be divisible by n_heads {self.n_heads} "
+                             "(tokens are projected to d_model; e.g. 264 or 384 for 6 heads)")
+        if self.latent_size % self.patch_grid:
+            raise ValueError(f"the latent size {self.latent_size} must be divisible by patch_grid {self.patch_grid}")
+        ctx = self.context_frames
+        if not 1 <= ctx < self.max_frames:
+            raise ValueError(f"extrapolation_context {ctx} must be in 1..{self.max_frames - 1}")
+        if not 0 <= self.dropout < 1 or self.min_std <= 0:
+            raise ValueError("dropout must be in [0, 1) and min_std > 0")
+        if self.num_locations < 1 or self.num_augmentations < 1:
+            raise ValueError("num_locations and num_augmentations must be >= 1")
+
+    @property
+    def latent_channels(self) -> int:
+        return self.vaegan.latent_channels
+
+    @property
+    def latent_size(self) -> int:
+        return self.vaegan.latent_size
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        return self.vaegan.latent_shape
+
+    @property
+    def num_patches(self) -> int:
+        return self.patch_grid ** 2
+
+    @property
+    def token_dim(self) -> int:
+        return self.latent_channels * (self.latent_size // self.patch_grid) ** 2
+
+    @property
+    def max_frames(self) -> int:
+        return self.observed + self.future
+
+    @property
+    def context_frames(self) -> int:
+        return self.extrapolation_context or self.observed
+
+    @property
+    def num_cond_tokens(self) -> int:
+        return int(self.use_location) + int(self.use_augmentation)
+
+
+# --------------------------------------------------------------------------------------------------
+# Building blocks
+# --------------------------------------------------------------------------------------------------
+
+def sinusoidal_encoding(positions: Tensor, dim: int) -> Tensor:
+    """``(L,)`` positions -> ``(L, dim)`` sine / cosine encoding (Vaswani et al.): channel ``2i`` is
+    ``sin(p / 10000^(2i/dim))``, channel ``2i+1`` the cosine."""
+    half = (dim + 1) // 2
+    freq = torch.exp(torch.arange(half, device=positions.device, dtype=torch.float32)
+                     * (-math.log(10000.0) / max(half, 1)))
+    ang = positions.to(torch.float32)[:, None] * freq[None]
+    pe = torch.stack([ang.sin(), ang.cos()], dim=-1).flatten(1)
+    return pe[:, :dim]
+
+
+class KVCache:
+    """Keys and values of every layer of one :class:`CausalTransformer`, in buffers preallocated for
+    ``capacity`` tokens (filled up to ``len(cache)``), plus the frame index of every cached token
+    (a CPU tensor, for the block-causal mask). Without a capacity the buffers grow by concatenation."""
+
+    def __init__(self, capacity: int | None = None):
+        self.capacity = capacity
+        self.layers: list[list[Tensor]] = []      # per layer [keys, values], (N, heads, capacity, d_head)
+        self.frames: Tensor | None = None
+
+    def __len__(self) -> int:
+        return 0 if self.frames is None else int(self.frames.numel())
+
+
+class Attention(nn.Module):
+    def __init__(self, d: int, heads: int, dropout: float):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.qkv = nn.Linear(d, 3 * d)
+        self.out = nn.Linear(d, d)
+
+    def forward(self, x: Tensor, mask: Tensor | None, cache: KVCache | None = None, layer: int = 0,
+                past: int = 0) -> Tensor:
+        n, length, d = x.shape
+        q, k, v = self.qkv(x).view(n, length, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        if cache is not None:
+            if len(cache.layers) <= layer:            # first call: allocate (or start) this layer's buffers
+                if cache.capacity is not None and cache.capacity >= length:
+                    kb = k.new_empty((n, self.heads, cache.capacity, d // self.heads))
+                    vb = torch.empty_like(kb)
+                    cache.layers.append([kb, vb])
+                else:
+                    cache.layers.append([k[:, :, :0], v[:, :, :0]])
+            kb, vb = cache.layers[layer]
+            end = past + length
+            if cache.capacity is not None and end <= kb.shape[2]:
+                kb[:, :, past:end] = k
+                vb[:, :, past:end] = v
+                k, v = kb[:, :, :end], vb[:, :, :end]
+            else:                                     # no (or too small a) buffer: concatenate
+                k = torch.cat([kb[:, :, :past], k], dim=2)
+                v = torch.cat([vb[:, :, :past], v], dim=2)
+                cache.layers[layer] = [k, v]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        return self.out(y.transpose(1, 2).reshape(n, length, d))
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block: x + attn(LN x), then x + MLP(LN x) (GELU)."""
+
+    def __init__(self, d: int, heads: int, d_ff: int, dropout: float):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(d)
+        self.attn = Attention(d, heads, dropout)
+        self.ln2 = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, d_ff), nn.GELU(), nn.Linear(d_ff, d))
+        self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+
+    def forward(self, x: Tensor, mask: Tensor | None, cache: KVCache | None = None, layer: int = 0,
+                past: int = 0) -> Tensor:
+        x = x + self.drop(self.attn(self.ln1(x), mask, cache, layer, past))
+        return x + self.drop(self.mlp(self.ln2(x)))
+
+
+class CausalTransformer(nn.Module):
+    """A stack of :class:`Block` s with a final LayerNorm; attention is block-causal over frames
+    (token ``i`` sees token ``j`` iff ``frame[j] <= frame[i]``; conditioning tokens have frame -1)."""
+
+    def __init__(self, d: int, heads: int, layers: int, d_ff: int, dropout: float):
+        super().__init__()
+        self.blocks = nn.ModuleList(Block(d, heads, d_ff, dropout) for _ in range(layers))
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, x: Tensor, frames: Tensor, cache: KVCache | None = None) -> Tensor:
+        """``x`` ``(N, L, d)`` new tokens with frame indices ``frames`` ``(L,)`` (a CPU tensor); with
+        ``cache`` they attend to the cached tokens too, and their keys / values are appended to it."""
+        past_frames = cache.frames if cache is not None else None
+        keys = frames if past_frames is None else torch.cat([past_frames, frames])
+        allowed = keys[None, :] <= frames[:, None]          # frame indices live on the CPU: no sync
+        mask = None if bool(allowed.all()) else allowed.to(x.device, non_blocking=True)
+        past = 0 if past_frames is None else int(past_frames.numel())
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, mask, cache, i, past)
+        if cache is not None:
+            cache.frames = keys
+        return self.norm(x)
+
+
+class TokenEmbedding(nn.Module):
+    """Latent patch tokens -> ``d_model`` (linear + learned patch embedding + sinusoidal frame
+    encoding), and the conditioning tokens (linear maps of the one-hot codes + a type embedding)."""
+
+    def __init__(self, cfg: LOPRConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.d = d
+        self.proj = nn.Linear(cfg.token_dim, d)
+        self.patch = nn.Parameter(torch.randn(cfg.num_patches, d) * 0.02)
+        self.use_location, self.use_augmentation = cfg.use_location, cfg.use_augmentation
+        self.cond_type = nn.Parameter(torch.randn(max(cfg.num_cond_tokens, 1), d) * 0.02)
+        self.location = nn.Linear(cfg.num_locations, d, bias=False) if cfg.use_location else None
+        self.augmentation = nn.Linear(cfg.num_augmentations, d, bias=False) if cfg.use_augmentation else None
+        self.register_buffer("pe", sinusoidal_encoding(torch.arange(cfg.max_frames), d), persistent=False)
+
+    def frames(self, tokens: Tensor, first_frame: int, extra: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``tokens`` ``(N, F, k, token_dim)`` of frames ``first_frame ..`` -> ``((N, F * k, d), frame
+        index of each token (F * k,))``; ``extra`` ``(N, F, k, d)`` is added before the encodings."""
+        n, f, k, _ = tokens.shape
+        h = self.proj(tokens)
+        if extra is not None:
+            h = h + extra
+        if first_frame + f > self.pe.shape[0]:
+            raise ValueError(f"frame index {first_frame + f - 1} is past the window of {self.pe.shape[0]} frames")
+        pe = self.pe[first_frame:first_frame + f].to(h.dtype)
+        h = h + self.patch[None, None] + pe[None, :, None]
+        idx = torch.arange(first_frame, first_frame + f).repeat_interleave(k)      # CPU
+        return h.reshape(n, f * k, self.d), idx
+
+    def cond(self, location: Tensor | None, augmentation: Tensor | None, n: int, device) -> tuple[Tensor, Tensor] | None:
+        toks = []
+        if self.location is not None:
+            toks.append(self.location(location))
+        if self.augmentation is not None:
+            toks.append(self.augmentation(augmentation))
+        if not toks:
+            return None
+        h = torch.stack(toks, dim=1) + self.cond_type[None, :len(toks)]
+        return h, torch.full((len(toks),), -1, dtype=torch.long)      # CPU, like the frame indices
+
+
+def count_parameters(module: nn.Module | None) -> int:
+    return 0 if module is None else int(sum(p.numel() for p in module.parameters()))
+
+
+# --------------------------------------------------------------------------------------------------
+# The model
+# --------------------------------------------------------------------------------------------------
+
+@register_model("lopr_deterministic", config=LOPRConfig, stochastic=False)
+@register_model("lopr", config=LOPRConfig)
+class LOPR(Predictor):
+    """LOPR predictor; see the module docstring. ``kv_cache`` (default True) selects the cached
+    roll-out; ``False`` recomputes the whole sequence at every step (identical outputs)."""
+
+    config: LOPRConfig
+
+    def __init__(self, config: LOPRConfig):
+        super().__init__(config)
+        if not isinstance(config, LOPRConfig):
+            raise TypeError(f"LOPR takes a LOPRConfig, got {type(config).__name__}")
+        cfg = config
+        self.kv_cache = True
+        self.conditioning_keys = ("location",) if cfg.use_location else ()
+        d = cfg.d_model
+
+        def stack(layers: int) -> CausalTransformer:
+            return CausalTransformer(d, cfg.n_heads, layers, cfg.d_ff, cfg.dropout)
+
+        self.decoder_embed = TokenEmbedding(cfg)
+        self.decoder = stack(cfg.n_layers)
+        self.out_head = nn.Linear(d, cfg.token_dim)
+        if cfg.residual:
+            nn.init.zeros_(self.out_head.weight)
+            nn.init.zeros_(self.out_head.bias)
+        if cfg.stochastic:
+            self.s_proj = nn.Linear(cfg.s_dim, d)
+            self.prior_embed = TokenEmbedding(cfg)
+            self.prior = stack(cfg.n_layers_prior)
+            self.prior_head = nn.Linear(d, 2 * cfg.s_dim)
+            self.posterior_embed = TokenEmbedding(cfg)
+            self.posterior = stack(cfg.n_layers_posterior)
+            self.posterior_head = nn.Linear(d, 2 * cfg.s_dim)
+        else:
+            self.s_proj = self.prior_embed = self.prior = self.prior_head = None
+            self.posterior_embed = self.posterior = self.posterior_head = None
+        c = cfg.latent_channels
+        self.register_buffer("latent_shift", torch.zeros(c))
+        self.register_buffer("latent_scale", torch.ones(c))
+        # The embedded VAE-GAN: encoder and decoder only (its discriminator is a training tool).
+        self.vaegan = VAEGAN(cfg.vaegan)
+        self.vaegan.discriminator = None
+        self.vaegan.requires_grad_(False)
+
+    # ---------------------------------------------------------------------------------------------
+    @property
+    def is_stochastic(self) -> bool:
+        return self.config.stochastic
+
+    def predictor_parameters(self) -> list[nn.Parameter]:
+        """The trainable parameters (everything but the frozen VAE-GAN)."""
+        return [p for n, p in self.named_parameters() if not n.startswith("vaegan.")]
+
+    def parameter_counts(self) -> dict[str, int]:
+        out = {"decoder": count_parameters(self.decoder) + count_parameters(self.decoder_embed)
+               + count_parameters(self.out_head),
+               "prior": count_parameters(self.prior) + count_parameters(self.prior_embed)
+               + count_parameters(self.prior_head),
+               "posterior": count_parameters(self.posterior) + count_parameters(self.posterior_embed)
+               + count_parameters(self.posterior_head) + count_parameters(self.s_proj),
+               "vaegan_encoder": count_parameters(self.vaegan.encoder),
+               "vaegan_decoder": count_parameters(self.vaegan.decoder)}
+        out["predictor"] = out["decoder"] + out["prior"] + out["posterior"]
+        return out
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.vaegan.eval()          # frozen: always in eval mode
+        return self
+
+    @torch.no_grad()
+    def load_vaegan_weights(self, vaegan: nn.Module) -> None:
+        """Copy the encoder and decoder weights of a trained VAE-GAN (same config) into the model."""
+        if getattr(vaegan, "config", None) is not None:
+            a = dataclasses.replace(vaegan.config, loss=self.config.vaegan.loss)
+            if a != self.config.vaegan:
+                raise ValueError("the VAE-GAN's architecture differs from config.vaegan")
+        self.vaegan.encoder.load_state_dict(vaegan.encoder.state_dict())
+        self.vaegan.decoder.load_state_dict(vaegan.decoder.state_dict())
+
+    @torch.no_grad()
+    def set_latent_stats(self, shift: Tensor, scale: Tensor) -> None:
+        """Per-channel normalisation of the latents: ``(mu - shift) / scale``."""
+        self.latent_shift.copy_(torch.as_tensor(shift, dtype=torch.float32).reshape(-1))
+        self.latent_scale.copy_(torch.as_tensor(scale, dtype=torch.float32).reshape(-1).clamp_min(1e-6))
+
+    def normalize(self, z: Tensor) -> Tensor:
+        """``(..., C, S, S)`` VAE-GAN latents -> model units."""
+        return (z - self.latent_shift[:, None, None].to(z.dtype)) / self.latent_scale[:, None, None].to(z.dtype)
+
+    def denormalize(self, z: Tensor) -> Tensor:
+        return z * self.latent_scale[:, None, None].to(z.dtype) + self.latent_shift[:, None, None].to(z.dtype)
+
+    # ---------------------------------------------------------------------------------------------
+    def patchify(self, z: Tensor) -> Tensor:
+        """``(..., C, S, S)`` -> ``(..., k, C * p * p)`` with ``p = S / patch_grid``, patches row-major."""
+        g, c, s = self.config.patch_grid, self.config.latent_channels, self.config.latent_size
+        p = s // g
+        lead = z.shape[:-3]
+        z = z.reshape(-1, c, g, p, g, p).permute(0, 2, 4, 1, 3, 5)
+        return z.reshape(*lead, g * g, c * p * p)
+
+    def unpatchify(self, t: Tensor) -> Tensor:
+        g, c, s = self.config.patch_grid, self.config.latent_channels, self.config.latent_size
+        p = s // g
+        lead = t.shape[:-2]
+        t = t.reshape(-1, g, g, c, p, p).permute(0, 3, 1, 4, 2, 5)
+        return t.reshape(*lead, c, s, s)
+
+    def _cond_inputs(self, n: int, location: Tensor | None, augmentation: Tensor | None, device, dtype):
+        cfg = self.config
+        if location is None:
+            location = torch.zeros(n, cfg.num_locations, device=device, dtype=dtype)
+        if augmentation is None:
+            augmentation = torch.zeros(n, cfg.num_augmentations, device=device, dtype=dtype)
+            augmentation[:, 0] = 1
+        location = location.to(device=device, dtype=dtype).reshape(-1, location.shape[-1])
+        augmentation = augmentation.to(device=device, dtype=dtype).reshape(-1, augmentation.shape[-1])
+        if location.shape != (n, cfg.num_locations) or augmentation.shape != (n, cfg.num_augmentations):
+            raise ValueError(f"conditioning: location must be ({n}, {cfg.num_locations}) and augmentation "
+                             f"({n}, {cfg.num_augmentations}); got {tuple(location.shape)} and "
+                             f"{tuple(augmentation.shape)}")
+        return location, augmentation
+
+    def _gaussian(self, head: nn.Module, h: Tensor) -> tuple[Tensor, Tensor]:
+        mean, raw = head(h).chunk(2, dim=-1)
+        return mean, F.softplus(raw) + self.config.min_std
+
+    @staticmethod
+    def _sample(mean: Tensor, std: Tensor, generator: torch.Generator | None) -> Tensor:
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        return mean + std * eps
+
+    def _with_cond(self, embed: TokenEmbedding, h: Tensor, fr: Tensor, cond) -> tuple[Tensor, Tensor]:
+        c = embed.cond(*cond, h.shape[0], h.device) if cond is not None else None
+        if c is None:
+            return h, fr
+        return torch.cat([c[0], h], dim=1), torch.cat([c[1], fr])
+
+    def _run(self, embed: TokenEmbedding, net: CausalTransformer, tokens: Tensor, first_frame: int,
+             cond, cache: KVCache | None, extra: Tensor | None = None) -> Tensor:
+        """Embed frames ``first_frame ..`` (prepending the conditioning tokens when ``cond`` is given),
+        run ``net``; returns the outputs of the frame tokens ``(N, F, k, d)``."""
+        n, f, k, _ = tokens.shape
+        h, fr = embed.frames(tokens, first_frame, extra)
+        if cond is not None:
+            h, fr = self._with_cond(embed, h, fr, cond)
+        y = net(h, fr, cache)
+        return y[:, y.shape[1] - f * k:].reshape(n, f, k, -1)
+
+    # ---------------------------------------------------------------------------------------------
+    def forward_train(self, z: Tensor, location: Tensor | None = None, augmentation: Tensor | None = None,
+                      generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """Teacher-forced pass over normalised latents ``z`` ``(B, T, C, S, S)``.
+
+        Returns ``pred`` and ``target`` ``(B, T - 1, C, S, S)`` (frames 1 .. T-1), and for the
+        stochastic model ``q_mean``, ``q_std`` (posterior of ``s_1 .. s_{T-1}``), ``p_mean``,
+        ``p_std`` (prior), each ``(B, T - 1, k, s_dim)``, and the sample ``s``.
+        """
+        cfg = self.config
+        b, t = z.shape[:2]
+        if t < 2:
+            raise ValueError("need at least 2 frames")
+        if t > cfg.max_frames:
+            raise ValueError(f"{t} frames exceed the window of {cfg.max_frames} (observed + future)")
+        tok = self.patchify(z)                                         # (B, T, k, D)
+        cond = self._cond_inputs(b, location, augmentation, z.device, z.dtype) if cfg.num_cond_tokens else None
+        out: dict[str, Tensor] = {"target": z[:, 1:]}
+        extra = None
+        if cfg.stochastic:
+            q = self._run(self.posterior_embed, self.posterior, tok, 0, cond, None)[:, 1:]
+            q_mean, q_std = self._gaussian(self.posterior_head, q)
+            p = self._run(self.prior_embed, self.prior, tok[:, :-1], 0, cond, None)
+            p_mean, p_std = self._gaussian(self.prior_head, p)
+            s = self._sample(q_mean, q_std, generator)
+            out.update(q_mean=q_mean, q_std=q_std, p_mean=p_mean, p_std=p_std, s=s)
+            extra = self.s_proj(s)
+        y = self._run(self.decoder_embed, self.decoder, tok[:, :-1], 0, cond, None, extra)
+        delta = self.out_head(y)
+        pred_tok = tok[:, :-1] + delta if cfg.residual else delta
+        out["pred"] = self.unpatchify(pred_tok)
+        return out
+
+    # ---------------------------------------------------------------------------------------------
+    def _window(self, tok: Tensor, n_steps: int, cond, generator, use_cache: bool) -> list[Tensor]:
+        """Predict ``n_steps`` frames after the context tokens ``tok`` ``(N, F0, k, D)`` (frames
+        ``0 .. F0-1`` of a window). Returns the predicted tokens, one ``(N, k, D)`` per step."""
+        cfg = self.config
+        n, f0 = tok.shape[:2]
+        frames = list(tok.unbind(1))
+        s_list: list[Tensor] = []           # s_1, s_2, ... as (N, k, s_dim)
+        if cfg.stochastic and f0 > 1:       # posterior on the context frames (they are known)
+            q = self._run(self.posterior_embed, self.posterior, tok, 0, cond, None)[:, 1:]
+            qm, qs = self._gaussian(self.posterior_head, q)
+            s_list = list(self._sample(qm, qs, generator).unbind(1))
+        preds: list[Tensor] = []
+        if use_cache:
+            cap = (cfg.num_cond_tokens + cfg.max_frames * cfg.num_patches)
+            c_prior, c_dec = KVCache(cap), KVCache(cap)
+            p_last = None
+            if cfg.stochastic:
+                p_last = self._run(self.prior_embed, self.prior, tok, 0, cond, c_prior)[:, -1]
+            if f0 > 1:       # decoder inputs of frames 0 .. F0-2 (they predict known frames)
+                extra = self.s_proj(torch.stack(s_list[:f0 - 1], 1)) if cfg.stochastic else None
+                self._run(self.decoder_embed, self.decoder, tok[:, :f0 - 1], 0, cond, c_dec, extra)
+            for i in range(n_steps):
+                t = f0 + i                   # the frame being predicted
+                extra = None
+                if cfg.stochastic:
+                    pm, ps = self._gaussian(self.prior_head, p_last)
+                    s_t = self._sample(pm, ps, generator)
+                    s_list.append(s_t)
+                    extra = self.s_proj(s_t)[:, None]
+                first = cond if (f0 == 1 and i == 0) else None   # the cond tokens are cached otherwise
+                y = self._run(self.decoder_embed, self.decoder, frames[t - 1][:, None], t - 1, first, c_dec,
+                              extra)[:, 0]
+                delta = self.out_head(y)
+                z_t = frames[t - 1] + delta if cfg.residual else delta
+                frames.append(z_t)
+                preds.append(z_t)
+                if cfg.stochastic and i + 1 < n_steps:
+                    p_last = self._run(self.prior_embed, self.prior, z_t[:, None], t, None, c_prior)[:, 0]
+        else:
+            for i in range(n_steps):
+                t = f0 + i
+                ctx = torch.stack(frames, 1)                        # frames 0 .. t-1
+                extra = None
+                if cfg.stochastic:
+                    p_last = self._run(self.prior_embed, self.prior, ctx, 0, cond, None)[:, -1]
+                    pm, ps = self._gaussian(self.prior_head, p_last)
+                    s_list.append(self._sample(pm, ps, generator))
+                    extra = self.s_proj(torch.stack(s_list[:t], 1))
+                y = self._run(self.decoder_embed, self.decoder, ctx, 0, cond, None, extra)[:, -1]
+                delta = self.out_head(y)
+                z_t = frames[t - 1] + delta if cfg.residual else delta
+                frames.append(z_t)
+                preds.append(z_t)
+        return preds
+
+    def rollout(self, z: Tensor, horizon: int, location: Tensor | None = None, augmentation: Tensor | None = None,
+                generator: torch.Generator | None = None, use_cache: bool | None = None,
+                return_info: bool = False):
+        """Autoregressive roll-out in latent space: normalised ``z`` ``(N, T_O, C, S, S)`` ->
+        ``(N, horizon, C, S, S)``. Windows of at most ``observed + future`` frames; beyond, the last
+        ``context_frames`` frames start a new window. ``return_info``: also a dict with the window
+        plan ``windows`` = [(context frames, predicted frames), ...]."""
+        cfg = self.config
+        use_cache = self.kv_cache if use_cache is None else bool(use_cache)
+        n = z.shape[0]
+        cond = self._cond_inputs(n, location, augmentation, z.device, z.dtype) if cfg.num_cond_tokens else None
+        tok = self.patchify(z)
+        if tok.shape[1] > cfg.max_frames - 1:          # keep the most recent frames that fit a window
+            tok = tok[:, -(cfg.max_frames - 1):]
+        preds: list[Tensor] = []
+        plan = []
+        ctx = tok
+        while len(preds) < horizon:
+            steps = min(horizon - len(preds), cfg.max_frames - ctx.shape[1])
+            plan.append((int(ctx.shape[1]), int(steps)))
+            new = self._window(ctx, steps, cond, generator, use_cache)
+            preds += new
+            allf = torch.cat([ctx, torch.stack(new, 1)], 1)
+            ctx = allf[:, -cfg.context_frames:]
+        out = self.unpatchify(torch.stack(preds, 1))
+        return (out, {"windows": plan}) if return_info else out
+
+    # ---------------------------------------------------------------------------------------------
+    def encode_observed(self, observed: Tensor) -> Tensor:
+        """``(B, T, H, W)`` probabilities -> VAE-GAN posterior means ``(B, T, C, S, S)`` (not normalised)."""
+        b, t, h, w = observed.shape
+        mu, _ = self.vaegan.encode(observed.reshape(b * t, 1, h, w).to(self.device))
+        return mu.reshape(b, t, *mu.shape[1:])
+
+    def decode_latents(self, z: Tensor) -> Tensor:
+        """``(..., C, S, S)`` VAE-GAN latents -> ``(..., H, W)`` probabilities, ``decode_batch`` frames per call."""
+        lead = z.shape[:-3]
+        flat = z.reshape(-1, *z.shape[-3:])
+        outs = [self.vaegan.decode(flat[i:i + self.config.decode_batch])[:, 0]
+                for i in range(0, flat.shape[0], self.config.decode_batch)]
+        out = torch.cat(outs) if outs else flat.new_zeros((0, self.config.vaegan.image_size, self.config.vaegan.image_size))
+        return out.reshape(*lead, *out.shape[-2:])
+
+    def predict_latents(self, z_obs: Tensor, horizon: int, num_samples: int = 1, conditioning: dict | None = None,
+                        generator: torch.Generator | None = None, use_cache: bool | None = None) -> Tensor:
+        """VAE-GAN latents ``(B, T_O, C, S, S)`` -> ``(B, K, horizon, C, S, S)`` (not normalised)."""
+        cond = conditioning or {}
+        b = z_obs.shape[0]
+        k_run = num_samples if self.config.stochastic else 1
+        z = self.normalize(z_obs)
+        loc, aug = cond.get("location"), cond.get("augmentation")
+        if k_run > 1:
+            z = z.repeat_interleave(k_run, 0)
+            loc = loc.repeat_interleave(k_run, 0) if isinstance(loc, Tensor) else loc
+            aug = aug.repeat_interleave(k_run, 0) if isinstance(aug, Tensor) else aug
+        pred = self.denormalize(self.rollout(z, horizon, loc, aug, generator, use_cache))
+        pred = pred.reshape(b, k_run, *pred.shape[1:])
+        if k_run != num_samples:
+            pred = pred.expand(b, num_samples, *pred.shape[2:])
+        return pred
+
+    def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
+                 generator: torch.Generator | None) -> Tensor:
+        img = self.config.vaegan.image_size
+        if observed.shape[-2:] != (img, img):
+            raise ValueError(f"LOPR's VAE-GAN takes {img} x {img} grids, got {tuple(observed.shape[-2:])}")
+        dev = observed.device
+        x = observed.to(self.device, torch.float32)
+        cond = {k: (v.to(self.device) if isinstance(v, Tensor) else v) for k, v in conditioning.items()}
+        z_obs = self.encode_observed(x)
+        b = x.shape[0]
+        k_run = num_samples if self.config.stochastic else 1
+        zp = self.predict_latents(z_obs, horizon, k_run, cond, generator)       # (B, k_run, H, C, S, S)
+        out = self.decode_latents(zp).clamp(0, 1)
+        if k_run != num_samples:
+            out = out.expand(b, num_samples, *out.shape[2:]).clone()
+        return out.to(dev)
