@@ -115,9 +115,6 @@ def eval_(
     typer.echo(f"wrote {paths['md']}, {paths['csv']}, {paths['json']}" + (f" and {n_gifs} GIFs" if n_gifs else ""))
 
 
-if __name__ == "__main__":
-    app()
-
 
 # Training, encoding and prediction commands (their modules import torch lazily per command).
 from .cli_lopr import predict as _predict, train_lopr as _train_lopr  # noqa: E402
@@ -127,3 +124,7 @@ _train_app.command("lopr")(_train_lopr)
 app.add_typer(_train_app, name="train")
 app.command("encode")(_encode)
 app.command("predict")(_predict)
+
+
+if __name__ == "__main__":
+    app()

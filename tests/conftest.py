@@ -1,7 +1,13 @@
 """Shared fixtures: synthetic datasets are generated, never committed."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+# Two cores are shared by the test process and the processes it starts (builds, Dask, DataLoader
+# workers): one BLAS / OpenMP thread each avoids oversubscription that slows torch down many times.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import pytest
 
