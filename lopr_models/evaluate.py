@@ -100,6 +100,8 @@ class ModelResult:
     memory_kind: str = ""
     device: str = "cpu"
     gifs: list = field(default_factory=list)
+    is_recon: float = math.nan       #: reconstruction IS of the model's latent space (VAE-GAN), if it has one
+    is_recon_sem: float = math.nan
 
 
 # --------------------------------------------------------------------------------------------------
@@ -267,7 +269,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
              max_sequences: int | None = None, batch_size: int = 4, device: str = "cpu",
              split_kind: str = "auto", seed: int = 0, gifs: int = 0, out: str | os.PathLike | None = None,
              speed_runs: int = 10, speed_horizon: int = 15, workers: int = 0,
-             progress: Callable[[str], None] | None = None) -> list[ModelResult]:
+             progress: Callable[[str], None] | None = None, recon_frames: int | None = 200) -> list[ModelResult]:
     """Evaluate ``models`` (registry names, checkpoint directories, or ``(label, model)`` pairs) on
     ``split`` of ``store``. Returns one :class:`ModelResult` per model; a horizon for which no window
     fits has ``n_sequences == 0`` and a ``note``. GIFs (``gifs`` per model and horizon) go to
@@ -376,6 +378,15 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         from ogmkit.store import open_store
         H, W = GridSpec.from_attr(open_store(store).attrs["grid"]).shape
         speed_input = torch.full((1, observed, H, W), 0.5)
+    # Reconstruction IS of each model's latent space: the VAE-GAN itself, or the one a LOPR model decodes with.
+    recon_scenes = sorted({name for (_, name) in ds.scene_info}) if "ds" in locals() else None
+    for (label, _, model), r in zip(loaded, results):
+        vae = model if hasattr(model, "encode") and hasattr(model, "decode") else getattr(model, "vaegan", None)
+        if isinstance(vae, torch.nn.Module):
+            from .encode import reconstruction_is
+            rec = reconstruction_is(vae, store, scenes=recon_scenes, max_frames=recon_frames)
+            r.is_recon, r.is_recon_sem = float(rec["is_recon"]), float(rec["is_recon_sem"])
+            say(f"  {label}: IS_recon {r.is_recon:.3f} ± {r.is_recon_sem:.3f} over {rec['n_frames']} frames")
     # All timings first, then all memory figures (the memory probe changes glibc's mmap threshold).
     for (label, _, model), r in zip(loaded, results):
         s = measure_speed(model, speed_input, horizon=speed_horizon, runs=speed_runs)
@@ -409,7 +420,7 @@ def format_table(results: Sequence[ModelResult], horizons: Sequence[int], observ
         if hm is not None and hm.n_sequences == 0:
             note_mark[h] = f"({chr(ord('a') + len(note_mark))})"
             notes.append(f"{note_mark[h]} {observed}→{h}: {hm.note or 'no sequence'}")
-    head = ["Model", "K"] + [f"IS {observed}→{h}" for h in horizons] + ["Hz", "Memory (MB)"] + \
+    head = ["Model", "K"] + [f"IS {observed}→{h}" for h in horizons] + ["IS_recon", "Hz", "Memory (MB)"] + \
         [f"MSE {observed}→{first}", f"SSIM {observed}→{first}", f"F1 {observed}→{first}"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
     for r in results:
@@ -417,7 +428,8 @@ def format_table(results: Sequence[ModelResult], horizons: Sequence[int], observ
         for h in horizons:
             hm = r.horizons.get(h)
             cells.append(f"n/a {note_mark[h]}" if h in note_mark else _pm(hm.is_mean, hm.is_sem, 2))
-        cells += [f"{r.hz:.1f}" if math.isfinite(r.hz) else "n/a",
+        cells += [_pm(r.is_recon, r.is_recon_sem, 2) if math.isfinite(r.is_recon) else "—",
+                  f"{r.hz:.1f}" if math.isfinite(r.hz) else "n/a",
                   f"{r.memory_mb:.1f}" if math.isfinite(r.memory_mb) else "n/a"]
         hm = r.horizons.get(first)
         if first in note_mark:
@@ -463,7 +475,7 @@ def write_results(results: Sequence[ModelResult], out: str | os.PathLike, horizo
     paths = dict(md=out / "results.md", csv=out / "results.csv", json=out / "results.json")
     paths["md"].write_text("\n".join(md) + "\n")
 
-    cols = ["model", "source", "K", "hz", "seconds_per_prediction", "memory_mb"]
+    cols = ["model", "source", "K", "hz", "seconds_per_prediction", "memory_mb", "is_recon", "is_recon_sem"]
     for h in horizons:
         k = f"{observed}_{h}"
         cols += [f"n_{k}", f"is_{k}_mean", f"is_{k}_sem", f"mse_{k}_mean", f"mse_{k}_sem", f"ssim_{k}_mean",
@@ -476,7 +488,8 @@ def write_results(results: Sequence[ModelResult], out: str | os.PathLike, horizo
         w = csv.writer(f)
         w.writerow(cols)
         for r in results:
-            row = [r.name, r.source, r.samples, num(r.hz), num(r.seconds_per_prediction), num(r.memory_mb)]
+            row = [r.name, r.source, r.samples, num(r.hz), num(r.seconds_per_prediction), num(r.memory_mb),
+                   num(r.is_recon), num(r.is_recon_sem)]
             for h in horizons:
                 hm = r.horizons.get(h) or HorizonMetrics(h, observed, note="not evaluated")
                 row += [hm.n_sequences, num(hm.is_mean), num(hm.is_sem), num(hm.mse_mean), num(hm.mse_sem),

@@ -61,7 +61,8 @@ def test_lopr_eval_fixed_frame(synth_store, tmp_path):
     md = (out / "results.md").read_text()
     lines = [ln for ln in md.splitlines() if ln.startswith("|")]
     head = _cells(lines[0])
-    assert head == ["Model", "K", "IS 5→15", "IS 5→30", "Hz", "Memory (MB)", "MSE 5→15", "SSIM 5→15", "F1 5→15"]
+    assert head == ["Model", "K", "IS 5→15", "IS 5→30", "IS_recon", "Hz", "Memory (MB)", "MSE 5→15", "SSIM 5→15",
+                    "F1 5→15"]
     rows = [_cells(ln) for ln in lines[2:]]
     assert [r[0] for r in rows] == ["fixed_frame", "fixed_frame:ckpt-ff"]
     for r in rows:
@@ -69,8 +70,9 @@ def test_lopr_eval_fixed_frame(synth_store, tmp_path):
         m = re.fullmatch(r"([0-9.]+) ± ([0-9.]+)", r[2])
         assert m and float(m.group(1)) > 0 and math.isfinite(float(m.group(2)))
         assert r[3].startswith("n/a")                        # 5 -> 30 needs 69 frames, the scenes have 60
-        assert float(r[4]) > 0 and float(r[5]) > 0
-        for cell in r[6:]:
+        assert r[4] == "—"                                   # fixed frame has no latent space
+        assert float(r[5]) > 0 and float(r[6]) > 0
+        for cell in r[7:]:
             assert re.fullmatch(r"[0-9.]+ ± [0-9.]+", cell), cell
     assert rows[0][2] == rows[1][2]                           # the checkpoint is the same model
     assert "no window of 5 + 30 frames at 10 Hz" in md
@@ -165,3 +167,29 @@ def test_lopr_eval_bad_store(tmp_path):
     res = runner.invoke(app, ["eval", "--data", str(tmp_path / "missing.zarr"), "--models", "fixed_frame",
                               "--out", str(tmp_path)])
     assert res.exit_code == 2 and "not a Zarr store" in _flat(res.output)
+
+
+def test_is_recon_column_for_models_with_a_latent_space(synth_store, tmp_path):
+    """A LOPR model (untrained, tiny) decodes through its VAE-GAN: lopr eval reports its IS_recon."""
+    import csv as _csv
+    import json as _json
+    from pathlib import Path as _Path
+
+    from lopr_models.evaluate import evaluate, write_results
+    from lopr_models.registry import create_model
+    cfg = _json.loads((_Path(__file__).resolve().parents[1] / "configs" / "lopr_tiny.json").read_text())
+    model_cfg = cfg.get("model", cfg)
+    try:
+        model = create_model("lopr_deterministic", **{k: v for k, v in model_cfg.items() if k != "name"})
+    except TypeError:
+        model = create_model("lopr_deterministic")
+    res = evaluate(synth_store, None, ["fixed_frame", ("lopr_tiny", model)], horizons=(15,), samples=1,
+                   max_sequences=4, speed_runs=2, recon_frames=20)
+    fixed, lopr = res
+    assert fixed.is_recon != fixed.is_recon                       # NaN: no latent space
+    assert lopr.is_recon > 0 and lopr.is_recon_sem >= 0
+    paths = write_results(res, tmp_path, (15,))
+    table = paths["md"].read_text() if hasattr(paths["md"], "read_text") else open(paths["md"]).read()
+    assert "IS_recon" in table
+    rows = list(_csv.DictReader(open(paths["csv"])))
+    assert rows[0]["is_recon"] == "" and float(rows[1]["is_recon"]) > 0
