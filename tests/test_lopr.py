@@ -450,3 +450,87 @@ def test_train_cli(synth_store, latents, vaegan_ckpt, tmp_path):
 # Slow: the recipe of docs/lopr.md beats the fixed-frame baseline on the synthetic store
 # ------------------------------------------------------------------------------------------------
 
+
+
+# ------------------------------------------------------------------------------------------------
+# Slow: the recipe of docs/lopr.md (synthetic store -> VAE-GAN -> latents -> LOPR -> lopr eval)
+# ------------------------------------------------------------------------------------------------
+
+#: The VAE-GAN of the recipe: a 16 x 16 x 16 latent (three halvings). The paper's 64 x 4 x 4 latent
+#: does not reconstruct the synthetic maps' thin structures within a CPU budget (a 16 x 8 x 8 one
+#: reached IS_recon 13.8 after 1500 steps, 18 min, against 3.9 for the fixed frame at k = 1).
+RECIPE_VAEGAN = {
+    "model": {"latent_channels": 16, "latent_size": 16, "base_channels": 16, "channel_mult": [1, 2, 4],
+              "norm_groups": 8, "disc_channels": 16, "disc_max_channels": 64, "disc_layers": 2, "disc_scales": 2},
+    "variant": "recon_kl_adv",
+    "loss": {"beta": 0.001, "adv_weight": 0.01, "r1_every": 8, "perceptual": "feature_matching"},
+    "train": {"steps": 1000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 250,
+              "image_every": 500, "log_every": 50, "keep_checkpoints": 2},
+}
+RECIPE_LOPR = {
+    "model": {"patch_grid": 2, "d_model": 132, "n_heads": 6, "n_layers": 3, "n_layers_prior": 3,
+              "n_layers_posterior": 3, "d_ff": 528, "s_dim": 32, "dropout": 0.1, "residual": True},
+    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 10, "anneal_steps": 1000},
+    "train": {"steps": 1500, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
+              "augment": "reverse", "checkpoint_every": 250, "image_every": 500, "log_every": 50,
+              "keep_checkpoints": 2},
+}
+
+
+def run_recipe(work: Path, say=print) -> dict:
+    """The recipe; every stage resumes / skips what ``work`` already holds (set LOPR_RECIPE_DIR to keep
+    it between runs). Returns the figures (best-of-10 IS 5 -> 15 on the val split, 30 windows)."""
+    from ogmkit.build import BuildConfig, build_store
+    from ogmkit.sources.base import SourceSpec
+    from ogmkit.synth.write_nuscenes import SynthConfig, generate
+
+    from lopr_models.encode import reconstruction_is
+    from lopr_models.evaluate import evaluate
+    from lopr_models.train import train_vaegan
+
+    work.mkdir(parents=True, exist_ok=True)
+    times = {}
+    t0 = time.perf_counter()
+    store = work / "data.zarr"
+    if not (store / "zarr.json").exists():      # 10 scenes x 12 s at 20 Hz; val = synth-0004, synth-0009
+        generate(work / "nuscenes", SynthConfig(n_scenes=10, seconds=12.0, seed=7, cameras=False))
+        build_store(SourceSpec("nuscenes", str(work / "nuscenes"), "v1.0-synth"), store, BuildConfig())
+    times["store_s"] = time.perf_counter() - t0
+    for name, cfg in (("vaegan.json", RECIPE_VAEGAN), ("lopr.json", RECIPE_LOPR)):
+        (work / name).write_text(json.dumps(cfg, indent=2))
+    t0 = time.perf_counter()
+    vae = train_vaegan(store, work / "vaegan", work / "vaegan.json", device="cpu", split="train", progress=False)
+    times["vaegan_s"] = time.perf_counter() - t0
+    rec = reconstruction_is(vae["checkpoint"], store, scenes=["synth-0004"], max_frames=40)
+    say(f"VAE-GAN: IS_recon {rec['is_recon']:.2f} (fixed frame at k=1: {rec['is_fixed_frame']:.2f})")
+    t0 = time.perf_counter()
+    encode_store(vae["checkpoint"], store, work / "latents.zarr", dtype="float32")
+    times["encode_s"] = time.perf_counter() - t0
+    ckpts = {}
+    for name, stochastic in (("lopr", True), ("lopr_deterministic", False)):
+        t0 = time.perf_counter()
+        s = train_lopr(store, work / "latents.zarr", vae["checkpoint"], work / name, work / "lopr.json",
+                       model_config={"stochastic": stochastic}, split="train", device="cpu", progress=False)
+        times[f"{name}_s"] = time.perf_counter() - t0
+        ckpts[name] = s["checkpoint"]
+    t0 = time.perf_counter()
+    res = evaluate(store, "val", [ckpts["lopr"], ckpts["lopr_deterministic"], "fixed_frame"], horizons=(15,),
+                   samples=10, max_sequences=30, batch_size=4, speed_runs=1)
+    times["eval_s"] = time.perf_counter() - t0
+    names = ["lopr", "lopr_deterministic", "fixed_frame"]
+    out = {"is_5_15": {n: r.horizons[15].is_mean for n, r in zip(names, res)},
+           "is_5_15_sem": {n: r.horizons[15].is_sem for n, r in zip(names, res)},
+           "is_recon": rec["is_recon"], "times": times}
+    say(json.dumps(out, indent=2))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason="measured once (docs/lopr.md): best-of-10 IS 5->15 27.4 for LOPR against "
+                                        "23.4 for the fixed frame on the val scenes: not yet below it")
+def test_recipe_beats_fixed_frame(tmp_path):
+    import os
+
+    work = Path(os.environ["LOPR_RECIPE_DIR"]) if os.environ.get("LOPR_RECIPE_DIR") else tmp_path
+    res = run_recipe(work)
+    assert res["is_5_15"]["lopr"] < res["is_5_15"]["fixed_frame"], res
