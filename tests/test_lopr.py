@@ -175,9 +175,9 @@ def test_prior_and_posterior_differ_and_the_kl_is_finite():
     assert not torch.allclose(out["q_mean"], out["p_mean"]) and not torch.allclose(out["q_std"], out["p_std"])
     assert bool((out["q_std"] > 0).all()) and bool((out["p_std"] > 0).all())
     terms = lopr_loss(out, beta=0.2)
-    assert all(math.isfinite(float(v.detach())) for v in terms.values())
-    assert float(terms["kl"].detach()) > 0 and float(terms["total"].detach()) == pytest.approx(
-        float(terms["recon"]) + 0.2 * float(terms["kl"]), rel=1e-5)
+    vals = {k: float(v.detach()) for k, v in terms.items()}
+    assert all(math.isfinite(v) for v in vals.values())
+    assert vals["kl"] > 0 and vals["total"] == pytest.approx(vals["recon"] + 0.2 * vals["kl"], rel=1e-5)
     terms["total"].backward()
     for net in (model.prior, model.posterior, model.decoder, model.s_proj):
         assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in net.parameters())
@@ -191,7 +191,7 @@ def test_prior_and_posterior_differ_and_the_kl_is_finite():
     # "future" scores only frames after the observed ones
     fut = lopr_loss(out, 0.2, LOPRLossConfig(frames="future"), observed=5)
     ref = (out["pred"][:, 4:] - out["target"][:, 4:]).pow(2).mean()
-    assert float(fut["recon"]) == pytest.approx(float(ref), rel=1e-5)
+    assert float(fut["recon"].detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
 
 
 @pytest.mark.parametrize("name", ["lopr", "lopr_deterministic"])

@@ -45,8 +45,8 @@ Pipeline of one forecast:
 
 Model width: the paper's tokens have 256 numbers and its transformers 6 layers and 6 heads; 256 is
 not divisible by 6, so tokens are *projected* to ``d_model = 264`` (6 heads of 44) and back. With
-``d_ff = 4 * d_model`` the three transformers (6 layers each) and the projections hold about 15.6 M
-parameters (``count_parameters``; the VAE-GAN's encoder and decoder, 44.9 M at paper size, come on
+``d_ff = 4 * d_model`` the three transformers (6 layers each) and the projections hold about 15.5 M
+parameters (``parameter_counts``; the VAE-GAN's encoder and decoder, 44.9 M at paper size, come on
 top and are frozen). The deterministic variant has only ``P_theta`` (5.2 M).
 
 Conditioning: ``conditioning["location"]`` ``(B, n_locations)`` one-hot over
@@ -69,7 +69,7 @@ from ..registry import register_model
 from .base import Predictor
 from .vaegan import VAEGAN, VAEGANConfig
 
-__all__ = ["LOPRConfig", "LOPR", "KVCache", "CausalTransformer", "TokenEmbedding", "sinusoidal_encoding",
+__all__ = ["LOPRConfig", "LOPR", "KVCache", "CausalTransformer", "TokenEmbedding", "Dense", "sinusoidal_encoding",
            "count_parameters"]
 
 
@@ -183,6 +183,35 @@ def sinusoidal_encoding(positions: Tensor, dim: int) -> Tensor:
     return pe[:, :dim]
 
 
+class Dense(nn.Module):
+    """``y = x W + b`` with the weight stored as ``(in, out)`` (the transpose of ``nn.Linear``'s), and
+    initialised like ``nn.Linear``. Same numbers as a Linear; the layout is for speed: on the CPU
+    MKL multiplies a few rows by an ``(in, out)`` matrix 2-2.5 x faster than by the transpose of an
+    ``(out, in)`` one (4 x 264 by 264 x 1056: 67 against 162 us with 2 threads), and single steps of
+    the cached roll-out are exactly such products."""
+
+    def __init__(self, d_in: int, d_out: int, bias: bool = True):
+        super().__init__()
+        w = torch.empty(d_out, d_in)
+        nn.init.kaiming_uniform_(w, a=math.sqrt(5))
+        self.weight = nn.Parameter(w.t().contiguous())
+        if bias:
+            bound = 1 / math.sqrt(d_in) if d_in > 0 else 0
+            self.bias = nn.Parameter(torch.empty(d_out).uniform_(-bound, bound))
+        else:
+            self.register_parameter("bias", None)
+        self.d_in, self.d_out = d_in, d_out
+
+    def forward(self, x: Tensor) -> Tensor:
+        lead = x.shape[:-1]
+        x2 = x.reshape(-1, self.d_in)
+        y = torch.addmm(self.bias, x2, self.weight) if self.bias is not None else x2 @ self.weight
+        return y.reshape(*lead, self.d_out)
+
+    def extra_repr(self) -> str:
+        return f"in={self.d_in}, out={self.d_out}, bias={self.bias is not None}"
+
+
 class KVCache:
     """Keys and values of every layer of one :class:`CausalTransformer`, in buffers preallocated for
     ``capacity`` tokens (filled up to ``len(cache)``), plus the frame index of every cached token
@@ -201,8 +230,8 @@ class Attention(nn.Module):
     def __init__(self, d: int, heads: int, dropout: float):
         super().__init__()
         self.heads, self.dropout = heads, dropout
-        self.qkv = nn.Linear(d, 3 * d)
-        self.out = nn.Linear(d, d)
+        self.qkv = Dense(d, 3 * d)
+        self.out = Dense(d, d)
 
     def forward(self, x: Tensor, mask: Tensor | None, cache: KVCache | None = None, layer: int = 0,
                 past: int = 0) -> Tensor:
@@ -239,7 +268,7 @@ class Block(nn.Module):
         self.ln1 = nn.LayerNorm(d)
         self.attn = Attention(d, heads, dropout)
         self.ln2 = nn.LayerNorm(d)
-        self.mlp = nn.Sequential(nn.Linear(d, d_ff), nn.GELU(), nn.Linear(d_ff, d))
+        self.mlp = nn.Sequential(Dense(d, d_ff), nn.GELU(), Dense(d_ff, d))
         self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
 
     def forward(self, x: Tensor, mask: Tensor | None, cache: KVCache | None = None, layer: int = 0,
@@ -280,12 +309,12 @@ class TokenEmbedding(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.d = d
-        self.proj = nn.Linear(cfg.token_dim, d)
+        self.proj = Dense(cfg.token_dim, d)
         self.patch = nn.Parameter(torch.randn(cfg.num_patches, d) * 0.02)
         self.use_location, self.use_augmentation = cfg.use_location, cfg.use_augmentation
         self.cond_type = nn.Parameter(torch.randn(max(cfg.num_cond_tokens, 1), d) * 0.02)
-        self.location = nn.Linear(cfg.num_locations, d, bias=False) if cfg.use_location else None
-        self.augmentation = nn.Linear(cfg.num_augmentations, d, bias=False) if cfg.use_augmentation else None
+        self.location = Dense(cfg.num_locations, d, bias=False) if cfg.use_location else None
+        self.augmentation = Dense(cfg.num_augmentations, d, bias=False) if cfg.use_augmentation else None
         self.register_buffer("pe", sinusoidal_encoding(torch.arange(cfg.max_frames), d), persistent=False)
 
     def frames(self, tokens: Tensor, first_frame: int, extra: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -344,18 +373,18 @@ class LOPR(Predictor):
 
         self.decoder_embed = TokenEmbedding(cfg)
         self.decoder = stack(cfg.n_layers)
-        self.out_head = nn.Linear(d, cfg.token_dim)
+        self.out_head = Dense(d, cfg.token_dim)
         if cfg.residual:
             nn.init.zeros_(self.out_head.weight)
             nn.init.zeros_(self.out_head.bias)
         if cfg.stochastic:
-            self.s_proj = nn.Linear(cfg.s_dim, d)
+            self.s_proj = Dense(cfg.s_dim, d)
             self.prior_embed = TokenEmbedding(cfg)
             self.prior = stack(cfg.n_layers_prior)
-            self.prior_head = nn.Linear(d, 2 * cfg.s_dim)
+            self.prior_head = Dense(d, 2 * cfg.s_dim)
             self.posterior_embed = TokenEmbedding(cfg)
             self.posterior = stack(cfg.n_layers_posterior)
-            self.posterior_head = nn.Linear(d, 2 * cfg.s_dim)
+            self.posterior_head = Dense(d, 2 * cfg.s_dim)
         else:
             self.s_proj = self.prior_embed = self.prior = self.prior_head = None
             self.posterior_embed = self.posterior = self.posterior_head = None
