@@ -7,6 +7,9 @@ stand-in when it is absent) and a 128 x 128 grid at 1/3 m:
 * ``ground``: pre-filter (NaN, ego box, height band) + radial ground segmentation;
 * ``ism``: the inverse sensor model (exact traversal of every kept return);
 * ``both``: the two together, as :func:`ogmkit.occupancy.measure_sweep` runs them;
+* ``ism_counts`` / ``both_counts``: the same with ``counts=True`` (exact pass
+  counts: every cell step of every ray) instead of the default state-only
+  traversal (same cell states, checked in the run);
 * ``fusion``: one Dempster-Shafer update with a sub-cell warp (for information);
 * the same ``ground`` / ``ism`` / ``both`` with :mod:`ogmkit.reference`.
 
@@ -124,7 +127,15 @@ def stages(points, sensor, grid, frames):
     def f_both():
         return measure_sweep(points, o, grid)
 
+    def f_ism_counts():
+        return inverse_sensor_model(points, ground, o, grid, keep=pf.keep, counts=True)
+
+    def f_both_counts():
+        return measure_sweep(points, o, grid, counts=True)
+
     meas = f_ism()
+    full = f_ism_counts()
+    assert np.array_equal(meas.state, full.state), "state-only traversal disagrees with the full one"
     fus = OccupancyFusion(grid)
     fus.update(meas)
     motion = se2(0.5, 0.02, 0.01)
@@ -136,7 +147,11 @@ def stages(points, sensor, grid, frames):
         "ground": timeit(f_ground, frames),
         "ism": timeit(f_ism, frames),
         "both": timeit(f_both, frames),
+        "ism_counts": timeit(f_ism_counts, frames),
+        "both_counts": timeit(f_both_counts, frames),
         "fusion": timeit(f_fusion, frames),
+        "cell_steps": int(meas.cell_steps),
+        "cell_steps_counts": int(full.passes.sum() + full.hits.sum()),
         "points": int(len(points)),
         "rays": int(pf.keep.sum()),
         "ground_points": int(ground.sum()),
@@ -198,6 +213,9 @@ def main(argv=None) -> int:
         "speedup": kern["both"]["frames_per_s"] / refs["both"]["frames_per_s"],
         "ground_frames_per_s": kern["ground"]["frames_per_s"],
         "ism_frames_per_s": kern["ism"]["frames_per_s"],
+        "counts_kernel_frames_per_s": kern["both_counts"]["frames_per_s"],
+        "counts_speedup": kern["both_counts"]["frames_per_s"] / refs["both"]["frames_per_s"],
+        "state_over_counts_ism": kern["ism"]["frames_per_s"] / kern["ism_counts"]["frames_per_s"],
         "waymo_kernel_frames_per_s": wk["both"]["frames_per_s"],
         "waymo_points": wk["points"],
     }
@@ -219,6 +237,12 @@ def main(argv=None) -> int:
         k, r = kern[s], refs[s]
         print(f"{s:<10}{k['ms']:>10.3f}{k['frames_per_s']:>12.0f}{r['ms']:>10.1f}{r['frames_per_s']:>9.2f}"
               f"{k['frames_per_s'] / r['frames_per_s']:>10.0f}{k['wall_frames_per_s']:>10.0f}")
+    for s, r in (("ism_counts", "ism"), ("both_counts", "both")):
+        k, rr = kern[s], refs[r]
+        print(f"{s:<12}{k['ms']:>8.3f}{k['frames_per_s']:>12.0f}{rr['ms']:>10.1f}{rr['frames_per_s']:>9.2f}"
+              f"{k['frames_per_s'] / rr['frames_per_s']:>10.0f}{k['wall_frames_per_s']:>10.0f}")
+    print(f"cell steps per sweep: {kern['cell_steps']} (state-only traversal) against {kern['cell_steps_counts']} "
+          f"(every cell of every ray, counts=True); state-only ISM {out['state_over_counts_ism']:.2f}x the full one")
     print(f"{'fusion':<10}{kern['fusion']['ms']:>10.3f}{kern['fusion']['frames_per_s']:>12.0f}  (DS update + warp)")
     print(f"waymo-size sweep ({wk['points']} points, {wk['rays']} rays): ground {wk['ground']['ms']:.3f} ms, "
           f"ism {wk['ism']['ms']:.3f} ms, both {wk['both']['ms']:.3f} ms = {wk['both']['frames_per_s']:.0f} frames/s")

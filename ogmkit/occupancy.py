@@ -16,6 +16,7 @@ relative ego pose (bilinear, sub-cell) before each update.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Iterable, Mapping
 
 import numpy as np
@@ -29,7 +30,13 @@ from ogmkit.kernels.fusion import (
     warp_bilinear_kernel,
 )
 from ogmkit.kernels.ground import sector_tables
-from ogmkit.kernels.raycast import azimuth_occupancy_kernel, ism_kernel
+from ogmkit.kernels.raycast import (
+    STATE_EPS,
+    _pass_state_cells,
+    azimuth_occupancy_kernel,
+    ism_kernel,
+    ism_state_kernel,
+)
 
 __all__ = [
     "Measurement",
@@ -45,6 +52,8 @@ __all__ = [
 
 #: default number of azimuth bins used to infer rays without a return (1/3 degree)
 N_AZIMUTH_BINS = 1080
+#: azimuth bins of the state-only traversal's free-space certificate (about 0.35 degree on average)
+N_STATE_BINS = 1024
 
 
 def logit(p: float) -> float:
@@ -58,12 +67,19 @@ class Measurement:
     ``hits``: non-ground returns in the cell; ``passes``: rays that crossed the
     cell (ground returns included, up to their own cell).  The per-frame cell
     state is occupied if ``hits > 0``, else free if ``passes > 0``, else unknown.
+
+    With ``counts=False`` (the state-only traversal, the default of
+    :func:`inverse_sensor_model`) ``passes`` is 1 where at least one ray
+    passed and 0 elsewhere; ``hits`` are always counts.  ``cell_steps`` is the
+    number of cell steps the traversal took (for benchmarks).
     """
 
     hits: np.ndarray
     passes: np.ndarray
     n_rays: int = 0
     n_virtual_rays: int = 0
+    counts: bool = True
+    cell_steps: int = -1
 
     @property
     def state(self) -> np.ndarray:
@@ -128,6 +144,7 @@ def inverse_sensor_model(
     n_azimuth_bins: int = N_AZIMUTH_BINS,
     mark_ego: bool = False,
     ego_box: EgoBox = NUSCENES_EGO_BOX,
+    counts: bool = False,
 ) -> Measurement:
     """2D inverse sensor model: exact ray traversal from the sensor to every return.
 
@@ -150,6 +167,13 @@ def inverse_sensor_model(
         ``returns`` points (default: ``keep``).
     mark_ego:
         Count the cells of the ego footprint as hit.
+    counts:
+        ``True``: exact pass counts (every cell step of every ray).  ``False``
+        (default): the state-only traversal (:func:`~ogmkit.kernels.raycast.
+        ism_state_kernel`), which proves most cells near the sensor free
+        without stepping through them; every cell's state (occupied / free /
+        unknown) and the hit counts are exactly those of ``counts=True``, the
+        passes are 0 / 1.
     """
     p = np.asarray(points)
     if p.ndim != 2 or p.shape[1] < 2:
@@ -168,12 +192,8 @@ def inverse_sensor_model(
         if k.shape != (n,):
             raise ValueError(f"keep must have shape ({n},), got {k.shape}")
     H, W = grid.shape
-    hits = np.zeros((H, W), dtype=np.int32)
-    pass_rows = np.zeros((H, W + 2), dtype=np.int32)  # spare columns: see kernels.raycast._walk
-    pass_cols = np.zeros((W, H + 2), dtype=np.int32)
     res = grid.resolution_m
-    n_rays = ism_kernel(p, k, g, grid.x_max, grid.y_max, res, ox, oy, hits, pass_rows, pass_cols)
-    n_virtual = 0
+    n_real = int(n)
     if free_missing:
         if missing_azimuths is None:
             ret = k if returns is None else np.asarray(returns, dtype=bool)
@@ -182,15 +202,39 @@ def inverse_sensor_model(
         if az.size:
             reach = 2.0 * (H + W) * res  # well beyond the grid: rays are clipped at the border
             virt = np.stack([ox + reach * np.cos(az), oy + reach * np.sin(az)], axis=1)
-            n_virtual = ism_kernel(
-                virt, np.ones(az.size, dtype=bool), np.ones(az.size, dtype=bool),
-                grid.x_max, grid.y_max, res, ox, oy, hits, pass_rows, pass_cols,
-            )
-    passes = pass_rows[:, :W] + pass_cols[:, :H].T
+            p = np.concatenate([p[:, :2].astype(np.float64), virt])
+            k = np.concatenate([k, np.ones(az.size, dtype=bool)])
+            g = np.concatenate([g, np.ones(az.size, dtype=bool)])
+    hits = np.zeros((H, W), dtype=np.int32)
+    pass_rows = np.zeros((H, W + 2), dtype=np.int32)  # spare columns: see kernels.raycast.ism_kernel
+    pass_cols = np.zeros((W, H + 2), dtype=np.int32)
+    if counts:
+        n_traced = ism_kernel(p, k, g, grid.x_max, grid.y_max, res, ox, oy, hits, pass_rows, pass_cols)
+        steps = -1
+        passes = pass_rows[:, :W] + pass_cols[:, :H].T
+    else:
+        tables = _state_tables(H, W, (grid.x_max - ox) / res, (grid.y_max - oy) / res, N_STATE_BINS)
+        certified = np.zeros(H * W, dtype=np.bool_)
+        n_traced, steps = ism_state_kernel(
+            p, k, g, grid.x_max, grid.y_max, res, ox, oy, hits, pass_rows, pass_cols,
+            certified, N_STATE_BINS, *tables,
+        )
+        passes = ((pass_rows[:, :W] + pass_cols[:, :H].T) > 0) | certified.reshape(H, W)
+        passes = passes.astype(np.int32)
+    n_virtual = int(k[n_real:].sum()) if p.shape[0] > n_real else 0
     if mark_ego:
         ego = ego_footprint_mask(grid, ego_box)
         hits[ego] = np.maximum(hits[ego], 1)
-    return Measurement(hits, passes, int(n_rays), int(n_virtual))
+    return Measurement(hits, passes, int(n_traced) - n_virtual, n_virtual, counts=bool(counts), cell_steps=int(steps))
+
+
+@lru_cache(maxsize=32)
+def _state_tables(H: int, W: int, u0: float, v0: float, n_bins: int) -> tuple[np.ndarray, ...]:
+    """Per-cell tables of the state-only traversal for one grid and sensor position (cached)."""
+    out = _pass_state_cells(int(H), int(W), float(u0), float(v0), int(n_bins), STATE_EPS)
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 @dataclass(frozen=True)
@@ -216,13 +260,16 @@ def measure_sweep(
     missing_azimuths: np.ndarray | None = None,
     n_azimuth_bins: int = N_AZIMUTH_BINS,
     mark_ego: bool = False,
+    counts: bool = False,
 ) -> SweepMeasurement:
     """Pre-filter, segment the ground and run the inverse sensor model on one sweep.
 
     ``points`` ``(N, >=3)`` in the ego frame; ``origin_xy`` the sensor's
     position in the ego frame.  For the missing-ray inference every finite
     point outside the ego box counts as a return (also those the height band
-    removed: something was hit in that direction).
+    removed: something was hit in that direction).  ``counts``: exact pass
+    counts instead of the (faster, state-exact) 0 / 1 passes, see
+    :func:`inverse_sensor_model`.
     """
     pf = prefilter(points, ego_box=ego_box, z_range=z_range, max_range_m=max_range_m, centre_xy=origin_xy)
     ground = segment_ground(points, ground_method, keep=pf.keep, origin_xy=origin_xy, **dict(ground_params or {}))
@@ -233,7 +280,7 @@ def measure_sweep(
         points, ground, origin_xy, grid,
         keep=pf.keep, free_missing=free_missing, missing_azimuths=missing_azimuths,
         returns=returns, n_azimuth_bins=n_azimuth_bins, mark_ego=mark_ego,
-        ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX,
+        ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX, counts=counts,
     )
     return SweepMeasurement(m, ground, pf)
 

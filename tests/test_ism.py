@@ -51,11 +51,17 @@ def test_kernel_equals_reference_on_random_sweeps(seed, h, w, res, n, spread, gr
     grid = GridSpec((h, w), res)
     pts, ground, origin = random_sweep(seed, grid, n, spread, ground_frac)
     keep = np.random.default_rng(seed + 1).random(n) > 0.1
-    m = inverse_sensor_model(pts, ground, origin, grid, keep=keep)
+    m = inverse_sensor_model(pts, ground, origin, grid, keep=keep, counts=True)
     hits, passes = ref.ism_counts(pts, keep, ground, grid, origin)
     np.testing.assert_array_equal(m.hits, hits)
     np.testing.assert_array_equal(m.passes, passes)
     assert m.n_rays == keep.sum()
+    # the state-only traversal (the default): same states and hits, 0 / 1 passes
+    fast = inverse_sensor_model(pts, ground, origin, grid, keep=keep)
+    assert not fast.counts and fast.n_rays == m.n_rays
+    np.testing.assert_array_equal(fast.state, m.state)  # m: counts equal to the reference
+    np.testing.assert_array_equal(fast.hits, hits)
+    np.testing.assert_array_equal(fast.passes, (passes > 0).astype(np.int32))
     # every traced ray leaves exactly one pass or hit in its own end cell (in-grid returns)
     assert m.hits.sum() == (keep & ~ground & grid.contains(pts[:, :2].astype(np.float64))).sum()
 
@@ -67,10 +73,45 @@ def test_kernel_equals_reference_with_origin_on_grid_lines(seed, n):
     grid = GridSpec((128, 128), 1 / 3)
     pts, ground, _ = random_sweep(seed, grid, n)
     for origin in [(0.986, 0.0), (0.0, 0.0), (grid.x_max - 1e-9, grid.y_min + 1e-9)]:
-        m = inverse_sensor_model(pts, ground, origin, grid)
+        m = inverse_sensor_model(pts, ground, origin, grid, counts=True)
         hits, passes = ref.ism_counts(pts, np.ones(n, bool), ground, grid, origin)
         np.testing.assert_array_equal(m.hits, hits)
         np.testing.assert_array_equal(m.passes, passes)
+        fast = inverse_sensor_model(pts, ground, origin, grid)
+        np.testing.assert_array_equal(fast.state, m.state)
+        np.testing.assert_array_equal(fast.hits, hits)
+
+
+def lidar_like_sweep(seed, n_az, n_beams, origin, grid):
+    """Rings of ground returns, clutter and long rays, sorted by azimuth like a spinning LiDAR."""
+    rng = np.random.default_rng(seed)
+    az = np.repeat(np.sort(rng.uniform(0, 2 * np.pi, n_az)), n_beams)
+    ring = np.tile(np.geomspace(1.0, 60.0, n_beams), n_az) * rng.uniform(0.97, 1.03, n_az * n_beams)
+    obstacle = rng.random(n_az * n_beams) < 0.3
+    r = np.where(obstacle, np.minimum(ring, rng.uniform(0.5, 40.0, ring.shape)), ring)
+    pts = np.zeros((r.size, 3), np.float32)
+    pts[:, 0] = origin[0] + r * np.cos(az)
+    pts[:, 1] = origin[1] + r * np.sin(az)
+    return pts, ~obstacle
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_az=st.integers(1, 400), n_beams=st.integers(1, 32),
+       size=st.integers(8, 160), on_line=st.booleans(), free_missing=st.booleans())
+def test_state_traversal_equals_full_traversal_on_lidar_like_sweeps(seed, n_az, n_beams, size, on_line, free_missing):
+    # dense sweeps are where the certificate skips most of the work; the sensor on a grid line
+    # (nuScenes) or anywhere, with and without the free rays of missing directions
+    grid = GridSpec((size, size), 1 / 3)
+    rng = np.random.default_rng(seed)
+    origin = (0.986, 0.0) if on_line else tuple(rng.uniform(-0.45, 0.45, 2) * np.array(grid.extent_m))
+    pts, ground = lidar_like_sweep(seed, n_az, n_beams, origin, grid)
+    full = inverse_sensor_model(pts, ground, origin, grid, counts=True, free_missing=free_missing)
+    fast = inverse_sensor_model(pts, ground, origin, grid, free_missing=free_missing)
+    np.testing.assert_array_equal(fast.state, full.state)
+    np.testing.assert_array_equal(fast.hits, full.hits)
+    assert (fast.n_rays, fast.n_virtual_rays) == (full.n_rays, full.n_virtual_rays)
+    if n_az * n_beams > 2000:  # the certificate does its job on dense sweeps
+        assert fast.cell_steps < 0.5 * int(full.passes.sum() + full.hits.sum())
 
 
 # ------------------------------------------------------------- geometry
@@ -115,7 +156,7 @@ def test_rays_leaving_the_grid_are_clipped():
     # (not exactly diagonal: through lattice corners the kernel, like Amanatides-Woo,
     # also counts one side cell, which the crossing-sort reference does not)
     far = np.array([[1000.0, 0.5, 0.0], [-1e6, -1.1e6, 0.0], [3.2, 1e9, 0.0]], np.float32)
-    m = inverse_sensor_model(far, np.zeros(3, bool), (0.5, 0.5), grid)
+    m = inverse_sensor_model(far, np.zeros(3, bool), (0.5, 0.5), grid, counts=True)
     assert m.hits.sum() == 0
     # the first ray runs straight ahead along one column to the top edge
     col = grid.cell_index(np.array([[0.0, 0.5]]))[0, 1]
@@ -123,6 +164,7 @@ def test_rays_leaving_the_grid_are_clipped():
     assert (m.passes[: row0 + 1, col] >= 1).all()
     hits, passes = ref.ism_counts(far, np.ones(3, bool), np.zeros(3, bool), grid, (0.5, 0.5))
     np.testing.assert_array_equal(m.passes, passes)
+    np.testing.assert_array_equal(inverse_sensor_model(far, np.zeros(3, bool), (0.5, 0.5), grid).state, m.state)
 
 
 def test_free_missing_rays_and_ego_marking():
@@ -195,11 +237,14 @@ def test_real_sweeps_through_both_kernels():
         assert (s == -1).mean() > 0.3 and (s == 1).mean() < 0.2
         assert m.n_rays == kept.sum()
         if k == 0:  # the reference agrees on real data too (without the inferred free rays)
-            plain = inverse_sensor_model(pts, r.ground, sensor[:2], grid, keep=kept)
+            plain = inverse_sensor_model(pts, r.ground, sensor[:2], grid, keep=kept, counts=True)
             hits, passes = ref.ism_counts(pts, kept, r.ground, grid, sensor[:2])
             np.testing.assert_array_equal(plain.hits, hits)
             np.testing.assert_array_equal(plain.passes, passes)
             np.testing.assert_array_equal(m.hits, hits)
+            fast = inverse_sensor_model(pts, r.ground, sensor[:2], grid, keep=kept)
+            np.testing.assert_array_equal(fast.state, plain.state)  # the state-only traversal
+            assert fast.cell_steps < 0.2 * passes.sum()  # ... skips most cell steps here
 
 
 @settings(max_examples=25, deadline=None)

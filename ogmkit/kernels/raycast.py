@@ -225,3 +225,350 @@ def azimuth_occupancy_kernel(points, valid, ox, oy, n_bins, tan_edges, lut):
         if valid[i]:
             counts[sector_of(points[i, 0] - ox, points[i, 1] - oy, m, tan_edges, lut)] += 1
     return counts
+
+
+# ---------------------------------------------------------------------------
+# State-only inverse sensor model: exact occupied / free / unknown, less work
+# ---------------------------------------------------------------------------
+#
+# The fusion needs only each cell's *state* (hit > 0; else pass > 0; else
+# unknown), not the counts.  Near the sensor every cell is crossed by dozens
+# of rays, so most of the full traversal's cell steps re-mark cells that are
+# certainly free.  ``ism_state_kernel`` proves that cheaply and skips them,
+# without changing any cell's state:
+#
+# 1. *Certificate.*  The rays are binned by direction (``n_bins`` uniform
+#    bins of the "diamond" pseudo-angle of ``(du, dv)`` in grid coordinates, a
+#    monotonic function of the angle that costs one division; see
+#    :func:`pseudo_angle`) and each bin keeps its longest ray.  A cell is
+#    *certified free* when some bin lies entirely inside the cell's open
+#    pseudo-angle interval seen from the sensor and that bin's longest ray is
+#    longer than the distance to the cell's farthest corner: that ray then
+#    crosses the cell's interior and leaves it, so the full traversal gives
+#    the cell a pass that no hit takes away.
+# 2. *Safe radius.*  ``R[b]`` is the smallest distance from the sensor to an
+#    uncertified cell whose closed pseudo-angle interval meets bin ``b``.
+# 3. *Skip.*  A ray of bin ``b`` is stepped line by line along its major
+#    axis; in loop iteration ``k`` every cell it touches lies within
+#    ``(k + 1) * sqrt(2)`` cells of the sensor, in a direction of bin ``b``.
+#    So iterations ``2 <= k < L`` with ``L * sqrt(2) < R[b]`` touch only
+#    certified cells and are skipped (the column at any line is computed
+#    directly, so the walk resumes at ``k = L``); a ray that ends inside the
+#    safe radius is not walked at all (only its hit is recorded).  Iterations
+#    0 and 1, whose cells may touch the sensor (where angles are
+#    ill-conditioned), always run; cells within one cell of the sensor are
+#    never certified.
+#
+# The result: ``hits`` exact; a cell's pass counter holds the passes of the
+# iterations that ran, so it is positive exactly where the full count is
+# positive, once the certified cells are or-ed in.  Pseudo-angles carry a
+# margin of ``STATE_EPS`` (in the safe direction for each test), far above
+# rounding.  Tests compare the states with the full traversal on random
+# sweeps (``tests/test_ism.py``).
+
+STATE_EPS = 1e-9
+SQRT2 = 1.4142135623730951
+#: cells nearer than this (in cells) to the sensor are "origin cells": never certified
+NEAR = 0.01
+
+
+@njit(cache=True, inline="always")
+def pseudo_angle(du, dv):
+    """Diamond pseudo-angle of ``(du, dv)`` in ``[0, 4)``: 0 along +u, 1 along +v, ...
+
+    Monotonic in the counter-clockwise angle from +u towards +v, continuous
+    except at 4 = 0; ``(0, 0)`` gives 0.
+    """
+    if dv >= 0.0:
+        if du >= 0.0:
+            s = du + dv
+            return dv / s if s > 0.0 else 0.0
+        return 1.0 - du / (dv - du)
+    if du < 0.0:
+        return 2.0 - dv / (-du - dv)
+    return 3.0 + du / (du - dv)
+
+
+@njit(cache=True)
+def _pass_state_cells(H, W, u0, v0, n_bins, eps):
+    """Per-cell tables of the state kernel (depend on the grid and the sensor only).
+
+    Returns ``(in_lo, in_n, far2, dmin, ov_lo, ov_n)``: the first of the
+    ``in_n`` bins lying inside the cell's open pseudo-angle interval (mod
+    ``n_bins``), the squared distance to its farthest corner, the distance to
+    its nearest point, and the first of the ``ov_n`` bins meeting its closed
+    interval.  Origin cells (nearer than ``NEAR`` to the sensor) get ``in_n =
+    ov_n = 0`` and ``dmin = -1`` (never certified, never bounding a radius).
+    """
+    n = H * W
+    in_lo = np.zeros(n, np.int32)
+    in_n = np.zeros(n, np.int32)
+    far2 = np.zeros(n, np.float64)
+    dmin = np.full(n, -1.0)
+    ov_lo = np.zeros(n, np.int32)
+    ov_n = np.zeros(n, np.int32)
+    scale = n_bins / 4.0
+    for r in range(H):
+        for c in range(W):
+            i = r * W + c
+            ddu = max(r - u0, 0.0, u0 - (r + 1.0))
+            ddv = max(c - v0, 0.0, v0 - (c + 1.0))
+            d = np.sqrt(ddu * ddu + ddv * ddv)
+            fu = max(abs(r - u0), abs(r + 1.0 - u0))
+            fv = max(abs(c - v0), abs(c + 1.0 - v0))
+            far2[i] = fu * fu + fv * fv
+            if d <= NEAR:
+                continue
+            dmin[i] = d
+            pc = pseudo_angle(r + 0.5 - u0, c + 0.5 - v0)
+            lo = np.inf
+            hi = -np.inf
+            for k in range(4):
+                dp = pseudo_angle(r + (k & 1) - u0, c + (k >> 1) - v0) - pc
+                if dp > 2.0:
+                    dp -= 4.0
+                elif dp < -2.0:
+                    dp += 4.0
+                lo = min(lo, dp)
+                hi = max(hi, dp)
+            lo += pc
+            hi += pc
+            b0 = int(np.ceil((lo + eps) * scale))
+            b1 = int(np.floor((hi - eps) * scale)) - 1
+            if b1 >= b0:
+                in_lo[i] = b0 % n_bins
+                in_n[i] = b1 - b0 + 1
+            o0 = int(np.floor((lo - eps) * scale))
+            o1 = int(np.floor((hi + eps) * scale))
+            ov_lo[i] = o0 % n_bins
+            ov_n[i] = min(o1 - o0 + 1, n_bins)
+    return in_lo, in_n, far2, dmin, ov_lo, ov_n
+
+
+@njit(cache=True, inline="always")
+def _walk(flat, pos, pstep, j, base, step, k0, k1):
+    """Iterations ``k0 .. k1 - 1`` of a major-axis walk (see :func:`ism_kernel`); returns ``(j, pos)``."""
+    if step >= 0.0:
+        for k in range(k0, k1):
+            jn = int(base + k * step)
+            idx = np.uint64(pos + j)
+            flat[idx] += 1
+            flat[idx + np.uint64(1)] += j != jn
+            j = jn
+            pos += pstep
+    else:
+        for k in range(k0, k1):
+            jn = int(base + k * step)
+            idx = np.uint64(pos + jn)
+            flat[idx] += 1
+            flat[idx + np.uint64(1)] += j != jn
+            j = jn
+            pos += pstep
+    return j, pos
+
+
+@njit(cache=True)
+def ism_state_kernel(points, keep, ground, x_max, y_max, res, ox, oy, hits, pass_rows, pass_cols,
+                     certified, n_bins, in_lo, in_n, far2, dmin, ov_lo, ov_n):
+    """Exact per-cell *state* of one sweep with less traversal (see the notes above).
+
+    Same arguments and counters as :func:`ism_kernel`, plus ``certified``
+    ``(H * W,)`` bool (out: cells proven free without stepping) and the tables
+    of :func:`_pass_state_cells`.  ``hits`` are exact counts; a cell was passed
+    iff its pass counter is positive or it is certified.  Returns ``(rays,
+    cell steps taken)``.
+    """
+    H = hits.shape[0]
+    W = hits.shape[1]
+    sr = pass_rows.shape[1]
+    sc = pass_cols.shape[1]
+    fr = pass_rows.reshape(-1)
+    fc = pass_cols.reshape(-1)
+    u0 = (x_max - ox) / res
+    v0 = (y_max - oy) / res
+    n_pts = points.shape[0]
+    scale = n_bins / 4.0
+    # 1. the traced rays (compacted), their bins and the longest ray of each
+    #    bin (doubled for circular ranges)
+    ru = np.empty(n_pts, np.float64)
+    rv = np.empty(n_pts, np.float64)
+    rbin = np.empty(n_pts, np.int32)
+    rhit = np.empty(n_pts, np.bool_)
+    best = np.zeros(2 * n_bins, np.float64)
+    n_rays = 0
+    for i in range(n_pts):
+        if not keep[i]:
+            continue
+        u1 = (x_max - points[i, 0]) / res
+        v1 = (y_max - points[i, 1]) / res
+        du = u1 - u0
+        dv = v1 - v0
+        l2 = du * du + dv * dv
+        if not l2 < 1e300:  # NaN or inf: not traced
+            continue
+        b = min(int(pseudo_angle(du, dv) * scale), n_bins - 1)
+        ru[n_rays] = u1
+        rv[n_rays] = v1
+        rbin[n_rays] = b
+        rhit[n_rays] = not ground[i]
+        n_rays += 1
+        if l2 > best[b]:
+            best[b] = l2
+    for b in range(n_bins):
+        best[n_bins + b] = best[b]
+    # 2. certificates and safe radii
+    radius = np.full(n_bins, np.inf)
+    for ci in range(H * W):
+        d = dmin[ci]
+        if d < 0.0:
+            continue
+        f2 = far2[ci] * (1.0 + 1e-12) + 1e-12
+        b0 = in_lo[ci]
+        ok = False
+        for b in range(b0, b0 + in_n[ci]):
+            if best[b] > f2:
+                ok = True
+                break
+        if ok:
+            certified[ci] = True
+            continue
+        o0 = ov_lo[ci]
+        for b in range(o0, o0 + ov_n[ci]):
+            bb = b - n_bins if b >= n_bins else b
+            if d < radius[bb]:
+                radius[bb] = d
+    # 3. origin cells (at most 4): until each has a pass, rays are walked from
+    #    their start (only their first two iterations can touch them)
+    near = np.empty(4, np.int64)
+    n_near = 0
+    for ci in range(H * W):
+        if dmin[ci] < 0.0 and n_near < 4:
+            near[n_near] = ci
+            n_near += 1
+    # rays are taken in a scattered order (sweeps come sorted by azimuth, and
+    # each origin cell is reached from its own half of the directions)
+    walked = np.zeros(n_rays, np.bool_)
+    prime = 7919 if n_rays % 7919 else 7907
+    n_steps = 0
+    for s in range(n_rays if n_near > 0 else 0):
+        q = (s * prime) % n_rays
+        walked[q] = True
+        n_steps += _state_walk(ru[q], rv[q], rhit[q], radius[rbin[q]], False, u0, v0, H, W, hits, fr, sr, fc, sc)
+        ok = True
+        for t in range(n_near):
+            rr = near[t] // W
+            cc = near[t] - rr * W
+            if pass_rows[rr, cc] + pass_cols[cc, rr] <= 0:
+                ok = False
+        if ok:
+            break
+    # 4. the other rays: those ending inside their bin's safe radius only
+    #    record their hit (branch-free); the rest are walked past it
+    todo = np.empty(n_rays, np.int64)
+    n_todo = 0
+    hflat = hits.reshape(-1)
+    for t in range(n_rays):
+        u1 = ru[t]
+        v1 = rv[t]
+        inside = (u1 >= 0.0) & (u1 < H) & (v1 >= 0.0) & (v1 < W)
+        quick = inside & ((max(abs(u1 - u0), abs(v1 - v0)) + 2.0) * SQRT2 < radius[rbin[t]])
+        fresh = not walked[t]
+        cell = min(max(int(u1), 0), H - 1) * W + min(max(int(v1), 0), W - 1)
+        hflat[cell] += quick & rhit[t] & fresh
+        todo[n_todo] = t
+        n_todo += (not quick) & fresh
+    for t in range(n_todo):
+        r = todo[t]
+        n_steps += _state_walk(ru[r], rv[r], rhit[r], radius[rbin[r]], True, u0, v0, H, W, hits, fr, sr, fc, sc)
+    return n_rays, n_steps
+
+
+@njit(cache=True, inline="always")
+def _state_walk(u1, v1, hit, rb, near_ok, u0, v0, H, W, hits, fr, sr, fc, sc):
+    """Walk one ray (as :func:`ism_kernel`), skipping the iterations inside the safe radius ``rb``.
+
+    Iterations ``k < 2`` always run unless ``near_ok`` (the origin cells are
+    passed already).  ``fr`` / ``fc``: the flat row / column pass counters, ``sr``
+    / ``sc`` their row strides.  Returns the number of cell steps taken.
+    """
+    du = u1 - u0
+    dv = v1 - v0
+    inside = u1 >= 0.0 and u1 < H and v1 >= 0.0 and v1 < W
+    if inside:
+        ue = u1
+        ve = v1
+    else:
+        t = 1.0
+        if du > 0.0:
+            t = min(t, (H - u0) / du)
+        elif du < 0.0:
+            t = min(t, -u0 / du)
+        if dv > 0.0:
+            t = min(t, (W - v0) / dv)
+        elif dv < 0.0:
+            t = min(t, -v0 / dv)
+        ue = u0 + t * du
+        ve = v0 + t * dv
+    rows = abs(du) >= abs(dv)
+    if rows:
+        a0 = u0
+        b0f = v0
+        a_end = ue
+        b_end = ve
+        na = H
+        nb = W
+        flat = fr
+        stride = sr
+    else:
+        a0 = v0
+        b0f = u0
+        a_end = ve
+        b_end = ue
+        na = W
+        nb = H
+        flat = fc
+        stride = sc
+    ia0 = int(np.floor(a0))
+    j = int(np.floor(b0f))
+    ia_end = min(max(int(np.floor(a_end)), 0), na - 1)
+    jb_end = min(max(int(np.floor(b_end)), 0), nb - 1)
+    if a_end < a0 and a0 == ia0 and ia0 > 0:
+        ia0 -= 1
+    if b_end < b0f and b0f == j and j > 0:
+        j -= 1
+    steps = 0
+    if ia_end != ia0:
+        slope = (b_end - b0f) / (a_end - a0)
+        if ia_end > ia0:
+            n = ia_end - ia0
+            pstep = stride
+            base = b0f + ((ia0 + 1) - a0) * slope
+            step = slope
+        else:
+            n = ia0 - ia_end
+            pstep = -stride
+            base = b0f + (ia0 - a0) * slope
+            step = -slope
+        # iterations [k_a, k_b) touch certified cells only: skipped
+        k_a = 0 if near_ok else (2 if n > 2 else n)
+        if rb < 2.0 * (H + W):
+            k_b = max(k_a, min(n, int(rb / SQRT2 - 1e-9)))
+        else:
+            k_b = n
+        j, pos = _walk(flat, ia0 * stride, pstep, j, base, step, 0, k_a)
+        if k_b > k_a:
+            j = int(base + (k_b - 1) * step)
+            pos += (k_b - k_a) * pstep
+        j, pos = _walk(flat, pos, pstep, j, base, step, k_b, n)
+        steps = k_a + n - k_b
+    lo = min(j, jb_end)
+    idx = np.uint64(ia_end * stride + lo)
+    flat[idx] += 1
+    flat[idx + np.uint64(1)] += j != jb_end
+    if inside and hit:
+        flat[np.uint64(ia_end * stride + jb_end)] -= 1
+        if rows:
+            hits[ia_end, jb_end] += 1
+        else:
+            hits[jb_end, ia_end] += 1
+    return steps + 1
