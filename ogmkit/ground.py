@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ogmkit.kernels.ground import radial_ground_kernel, sector_tables
-from ogmkit.kernels.raycast import prefilter_kernel
+from ogmkit.kernels.prefilter import prefilter_kernel
 
 __all__ = [
     "GROUND_CLASSES",
@@ -36,6 +36,7 @@ __all__ = [
     "RADIAL_DEFAULTS",
     "RANSAC_DEFAULTS",
     "prefilter",
+    "prefilter_radial",
     "drop_nonfinite",
     "segment_ground",
     "radial_ground",
@@ -105,24 +106,25 @@ def prefilter(
     from ``centre_xy``.
     """
     p = _as_points(points)
+    keep, counts = prefilter_kernel(p, _prefilter_tuple(ego_box, z_range, max_range_m, centre_xy))
+    return _prefilter_result(keep, counts)
+
+
+def _prefilter_tuple(ego_box, z_range, max_range_m, centre_xy) -> tuple:
+    """The filters as the kernels take them (see :func:`ogmkit.kernels.prefilter.prefilter_kernel`)."""
     eb = ego_box.as_tuple() if ego_box is not None else (0.0, 0.0, 0.0, 0.0)
     zr = z_range if z_range is not None else (0.0, 0.0)
-    keep, n_bad, n_ego, n_z, n_r = prefilter_kernel(
-        p,
-        ego_box is not None,
-        float(eb[0]),
-        float(eb[1]),
-        float(eb[2]),
-        float(eb[3]),
-        z_range is not None,
-        float(zr[0]),
-        float(zr[1]),
-        max_range_m is not None,
-        float(max_range_m) if max_range_m is not None else 0.0,
-        float(centre_xy[0]),
-        float(centre_xy[1]),
-    )
-    return PrefilterResult(keep, int(n_bad), int(n_ego), int(n_z), int(n_r))
+    mr = float(max_range_m) if max_range_m is not None else 0.0
+    return (ego_box is not None, float(eb[0]), float(eb[1]), float(eb[2]), float(eb[3]),
+            z_range is not None, float(zr[0]), float(zr[1]),
+            max_range_m is not None, mr * mr, float(centre_xy[0]), float(centre_xy[1]))
+
+
+_NO_PREFILTER = (False, 0.0, 0.0, 0.0, 0.0, False, 0.0, 0.0, False, 0.0, 0.0, 0.0)
+
+
+def _prefilter_result(keep: np.ndarray, counts: np.ndarray) -> PrefilterResult:
+    return PrefilterResult(keep, int(counts[1]), int(counts[2]), int(counts[3]), int(counts[4]))
 
 
 def drop_nonfinite(points: np.ndarray) -> tuple[np.ndarray, int]:
@@ -189,13 +191,23 @@ def radial_ground(
     found.  Parameters and defaults: :data:`RADIAL_DEFAULTS`.
     """
     p = _as_points(points)
+    out = _radial(p, _keep_mask(p, keep, check_finite=False), None, origin_xy, params)
+    return out[0], out[1]
+
+
+def _radial(p: np.ndarray, keep: np.ndarray, pf: tuple | None, origin_xy, params: dict[str, Any], label=True):
+    """Run the radial kernel (with the pre-filter ``pf`` in its first pass when given, which then
+    fills ``keep``); the kernel skips NaN / inf itself. Returns the kernel's tuple."""
     prm = _merge(RADIAL_DEFAULTS, params, "radial")
     tan_edges, lut = sector_tables(int(prm["n_sectors"]))
     if not prm["ring_m"] > 0 or not prm["max_range_m"] > 0:
         raise ValueError("ring_m and max_range_m must be positive")
     return radial_ground_kernel(
         p,
-        _keep_mask(p, keep, check_finite=False),  # the kernel skips NaN / inf itself
+        keep,
+        pf if pf is not None else _NO_PREFILTER,
+        pf is not None,
+        bool(label),
         float(origin_xy[0]),
         float(origin_xy[1]),
         int(prm["n_sectors"]),
@@ -209,6 +221,33 @@ def radial_ground(
         tan_edges,
         lut,
     )
+
+
+def prefilter_radial(
+    points: np.ndarray,
+    *,
+    ego_box: EgoBox | None = NUSCENES_EGO_BOX,
+    z_range: tuple[float, float] | None = (-3.0, 4.0),
+    max_range_m: float | None = None,
+    origin_xy: tuple[float, float] = (0.0, 0.0),
+    **params: Any,
+) -> tuple[PrefilterResult, np.ndarray]:
+    """:func:`prefilter` then :func:`radial_ground` on the kept points, in one pass over the sweep.
+
+    Same results as the two calls (the range filter is measured from ``origin_xy``); returns
+    ``(PrefilterResult, ground mask (N,))``.
+    """
+    pf, out = _prefilter_radial(points, ego_box, z_range, max_range_m, origin_xy, params, label=True)
+    return pf, out[0]
+
+
+def _prefilter_radial(points, ego_box, z_range, max_range_m, origin_xy, params, label: bool):
+    """``(PrefilterResult, radial kernel tuple)``; ``label=False`` leaves the last pass (the labels)
+    to the caller (see :func:`ogmkit.kernels.ground.radial_ground_kernel`)."""
+    p = _as_points(points)
+    keep = np.zeros(p.shape[0], dtype=bool)
+    out = _radial(p, keep, _prefilter_tuple(ego_box, z_range, max_range_m, origin_xy), origin_xy, params, label)
+    return _prefilter_result(keep, out[2]), out
 
 
 def ransac_ground(

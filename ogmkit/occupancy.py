@@ -22,7 +22,15 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from ogmkit.grid import DEFAULT_GRID, GridSpec
-from ogmkit.ground import NUSCENES_EGO_BOX, EgoBox, PrefilterResult, prefilter, segment_ground
+from ogmkit.ground import (
+    NUSCENES_EGO_BOX,
+    EgoBox,
+    PrefilterResult,
+    _prefilter_radial,
+    prefilter,
+    prefilter_radial,
+    segment_ground,
+)
 from ogmkit.kernels.fusion import (
     ds_update_kernel,
     logodds_update_kernel,
@@ -70,7 +78,9 @@ class Measurement:
 
     With ``counts=False`` (the state-only traversal, the default of
     :func:`inverse_sensor_model`) ``passes`` is 1 where at least one ray
-    passed and 0 elsewhere; ``hits`` are always counts.  ``cell_steps`` is the
+    passed and 0 elsewhere, exactly so on every cell without a hit (an
+    occupied cell is occupied whatever its passes, and its passes are not
+    traced); ``hits`` are always counts.  ``cell_steps`` is the
     number of cell steps the traversal took (for benchmarks).
     """
 
@@ -145,6 +155,7 @@ def inverse_sensor_model(
     mark_ego: bool = False,
     ego_box: EgoBox = NUSCENES_EGO_BOX,
     counts: bool = False,
+    _labels: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Measurement:
     """2D inverse sensor model: exact ray traversal from the sensor to every return.
 
@@ -173,8 +184,10 @@ def inverse_sensor_model(
         ism_state_kernel`), which proves most cells near the sensor free
         without stepping through them; every cell's state (occupied / free /
         unknown) and the hit counts are exactly those of ``counts=True``, the
-        passes are 0 / 1.
+        passes are 0 / 1 (see :class:`Measurement`).
     """
+    if _labels is not None and (counts or free_missing):
+        raise ValueError("_labels works with the state-only traversal without free_missing")
     p = np.asarray(points)
     if p.ndim != 2 or p.shape[1] < 2:
         raise ValueError(f"points must be (N, >=2), got shape {p.shape}")
@@ -182,7 +195,7 @@ def inverse_sensor_model(
         p = p.astype(np.float64)
     n = p.shape[0]
     ox, oy = _check_origin(grid, origin_xy)
-    g = np.asarray(ground, dtype=bool)
+    g = np.asarray(ground, dtype=bool)  # with _labels: the output the kernel fills
     if g.shape != (n,):
         raise ValueError(f"ground must have shape ({n},), got {g.shape}")
     if keep is None:
@@ -206,21 +219,21 @@ def inverse_sensor_model(
             k = np.concatenate([k, np.ones(az.size, dtype=bool)])
             g = np.concatenate([g, np.ones(az.size, dtype=bool)])
     hits = np.zeros((H, W), dtype=np.int32)
-    pass_rows = np.zeros((H, W + 2), dtype=np.int32)  # spare columns: see kernels.raycast.ism_kernel
-    pass_cols = np.zeros((W, H + 2), dtype=np.int32)
     if counts:
+        pass_rows = np.zeros((H, W + 2), dtype=np.int32)  # spare columns: see kernels.raycast.ism_kernel
+        pass_cols = np.zeros((W, H + 2), dtype=np.int32)
         n_traced = ism_kernel(p, k, g, grid.x_max, grid.y_max, res, ox, oy, hits, pass_rows, pass_cols)
         steps = -1
         passes = pass_rows[:, :W] + pass_cols[:, :H].T
     else:
         tables = _state_tables(H, W, (grid.x_max - ox) / res, (grid.y_max - oy) / res, N_STATE_BINS)
-        certified = np.zeros(H * W, dtype=np.bool_)
+        passed = np.zeros((H + 2, W + 2), dtype=np.uint8)  # spare rows / columns: see ism_state_kernel
+        label = _labels is not None
+        cell, ceiling = _labels if label else (_NO_CELLS, _NO_CEILING)
         n_traced, steps = ism_state_kernel(
-            p, k, g, grid.x_max, grid.y_max, res, ox, oy, hits, pass_rows, pass_cols,
-            certified, N_STATE_BINS, *tables,
+            p, k, g, label, cell, ceiling, grid.x_max, grid.y_max, res, ox, oy, hits, passed, N_STATE_BINS, *tables,
         )
-        passes = ((pass_rows[:, :W] + pass_cols[:, :H].T) > 0) | certified.reshape(H, W)
-        passes = passes.astype(np.int32)
+        passes = passed[:H, :W]
     n_virtual = int(k[n_real:].sum()) if p.shape[0] > n_real else 0
     if mark_ego:
         ego = ego_footprint_mask(grid, ego_box)
@@ -228,10 +241,23 @@ def inverse_sensor_model(
     return Measurement(hits, passes, int(n_traced) - n_virtual, n_virtual, counts=bool(counts), cell_steps=int(steps))
 
 
+_NO_CELLS = np.zeros(0, dtype=np.int32)
+_NO_CEILING = np.zeros(0, dtype=np.float32)
+
+
 @lru_cache(maxsize=32)
 def _state_tables(H: int, W: int, u0: float, v0: float, n_bins: int) -> tuple[np.ndarray, ...]:
     """Per-cell tables of the state-only traversal for one grid and sensor position (cached)."""
-    out = _pass_state_cells(int(H), int(W), float(u0), float(v0), int(n_bins), STATE_EPS)
+    in_lo, in_n, far2, dmin, ov_lo, ov_n = _pass_state_cells(int(H), int(W), float(u0), float(v0), int(n_bins),
+                                                             STATE_EPS)
+    # compact (the kernel reads them for every cell of every sweep): int16 bins, float32 distances
+    # rounded outwards (far corners up, nearest points down), which only makes the tests stricter
+    f32 = far2.astype(np.float32)
+    f32 = np.where(f32.astype(np.float64) < far2, np.nextafter(f32, np.float32(np.inf)), f32)
+    d32 = dmin.astype(np.float32)
+    d32 = np.where((d32.astype(np.float64) > dmin) & (dmin >= 0), np.nextafter(d32, np.float32(-np.inf)), d32)
+    small = np.int16 if n_bins < 2**15 else np.int32
+    out = (in_lo.astype(small), in_n.astype(small), f32, d32, ov_lo.astype(small), ov_n.astype(small))
     for a in out:
         a.setflags(write=False)
     return out
@@ -271,8 +297,22 @@ def measure_sweep(
     counts instead of the (faster, state-exact) 0 / 1 passes, see
     :func:`inverse_sensor_model`.
     """
-    pf = prefilter(points, ego_box=ego_box, z_range=z_range, max_range_m=max_range_m, centre_xy=origin_xy)
-    ground = segment_ground(points, ground_method, keep=pf.keep, origin_xy=origin_xy, **dict(ground_params or {}))
+    if ground_method == "radial" and not counts and not free_missing:
+        # fused: pre-filter + radial binning in one pass, the labels in the ISM's first pass (same
+        # results as the separate calls below; tests/test_ism.py)
+        pf, out = _prefilter_radial(points, ego_box, z_range, max_range_m, origin_xy, dict(ground_params or {}),
+                                    label=False)
+        ground = out[0]
+        m = inverse_sensor_model(points, ground, origin_xy, grid, keep=pf.keep, mark_ego=mark_ego,
+                                 ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX,
+                                 _labels=(out[3], out[4]))
+        return SweepMeasurement(m, ground, pf)
+    if ground_method == "radial":  # pre-filter and binning in one pass over the points
+        pf, ground = prefilter_radial(points, ego_box=ego_box, z_range=z_range, max_range_m=max_range_m,
+                                      origin_xy=origin_xy, **dict(ground_params or {}))
+    else:
+        pf = prefilter(points, ego_box=ego_box, z_range=z_range, max_range_m=max_range_m, centre_xy=origin_xy)
+        ground = segment_ground(points, ground_method, keep=pf.keep, origin_xy=origin_xy, **dict(ground_params or {}))
     returns = None
     if free_missing and missing_azimuths is None and (z_range is not None or max_range_m is not None):
         returns = prefilter(points, ego_box=ego_box, z_range=None, max_range_m=None).keep

@@ -62,7 +62,7 @@ def sectors(dx: np.ndarray, dy: np.ndarray, n_sectors: int) -> np.ndarray:
 
 # ---------------------------------------------------------------- prefilter
 def prefilter(points, ego_box=None, z_range=None, max_range=None, centre=(0.0, 0.0)):
-    """Reference of :func:`ogmkit.kernels.raycast.prefilter_kernel`."""
+    """Reference of :func:`ogmkit.kernels.prefilter.prefilter_kernel`."""
     p = np.asarray(points)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)

@@ -61,7 +61,8 @@ def test_kernel_equals_reference_on_random_sweeps(seed, h, w, res, n, spread, gr
     assert not fast.counts and fast.n_rays == m.n_rays
     np.testing.assert_array_equal(fast.state, m.state)  # m: counts equal to the reference
     np.testing.assert_array_equal(fast.hits, hits)
-    np.testing.assert_array_equal(fast.passes, (passes > 0).astype(np.int32))
+    free = hits == 0  # on occupied cells the state-only passes are not needed, nor exact
+    np.testing.assert_array_equal(fast.passes[free], (passes[free] > 0).astype(np.int32))
     # every traced ray leaves exactly one pass or hit in its own end cell (in-grid returns)
     assert m.hits.sum() == (keep & ~ground & grid.contains(pts[:, :2].astype(np.float64))).sum()
 
@@ -261,3 +262,35 @@ def test_azimuth_bins_equal_reference(seed, n_bins):
     np.testing.assert_array_equal(got, ref.azimuth_counts(pts, valid, (0.986, 0.0), n_bins))
     az = missing_ray_azimuths(pts, valid, (0.986, 0.0), n_bins)
     assert len(az) == (got == 0).sum()
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_az=st.integers(1, 300), n_beams=st.integers(1, 32),
+       size=st.integers(8, 160), on_line=st.booleans(), ego=st.booleans())
+def test_fused_measure_sweep_equals_the_separate_kernels(seed, n_az, n_beams, size, on_line, ego):
+    # measure_sweep runs the pre-filter and the radial binning in one pass and labels the ground in
+    # the ISM's first pass; the results must be those of prefilter -> segment_ground -> ISM
+    from ogmkit.ground import NUSCENES_EGO_BOX, prefilter, segment_ground
+
+    grid = GridSpec((size, size), 1 / 3)
+    rng = np.random.default_rng(seed)
+    origin = (0.986, 0.0) if on_line else tuple(rng.uniform(-0.45, 0.45, 2) * np.array(grid.extent_m))
+    xy, _ = lidar_like_sweep(seed, n_az, n_beams, origin, grid)
+    pts = np.zeros((len(xy), 4), np.float32)
+    pts[:, :2] = xy[:, :2]
+    pts[:, 2] = rng.normal(0.0, 0.6, len(xy)) * (rng.random(len(xy)) < 0.5)
+    pts[rng.random(len(xy)) < 0.01, 1] = np.nan
+    box = NUSCENES_EGO_BOX if ego else None
+    got = measure_sweep(pts, origin, grid, ego_box=box, max_range_m=30.0)
+    pf = prefilter(pts, ego_box=box, max_range_m=30.0, centre_xy=origin)
+    ground = segment_ground(pts, keep=pf.keep, origin_xy=origin)
+    m = inverse_sensor_model(pts, ground, origin, grid, keep=pf.keep, counts=True)
+    np.testing.assert_array_equal(got.prefilter.keep, pf.keep)
+    assert (got.prefilter.n_nonfinite, got.prefilter.n_ego, got.prefilter.n_height, got.prefilter.n_range) == (
+        pf.n_nonfinite, pf.n_ego, pf.n_height, pf.n_range)
+    np.testing.assert_array_equal(got.ground, ground)
+    np.testing.assert_array_equal(got.measurement.state, m.state)
+    np.testing.assert_array_equal(got.measurement.hits, m.hits)
+    full = measure_sweep(pts, origin, grid, ego_box=box, max_range_m=30.0, counts=True)
+    np.testing.assert_array_equal(full.measurement.passes, m.passes)
+    np.testing.assert_array_equal(full.ground, ground)

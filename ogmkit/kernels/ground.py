@@ -38,6 +38,8 @@ from functools import lru_cache
 import numpy as np
 from numba import njit
 
+from ogmkit.kernels.prefilter import prefilter_code
+
 LUT_SIZE = 4096
 
 
@@ -126,6 +128,9 @@ def sectors_kernel(xy, cx, cy, n_sectors, tan_edges, lut):
 def radial_ground_kernel(
     points,
     keep,
+    pf,
+    do_prefilter,
+    label,
     cx,
     cy,
     n_sectors,
@@ -142,9 +147,15 @@ def radial_ground_kernel(
     """Radial ground segmentation (see module docstring).
 
     ``points``: ``(N, >=3)`` ego-frame points (any float dtype); ``keep``:
-    ``(N,)`` bool, points to use (others are never ground).  Returns ``(ground
-    (N,) bool, ground_height (n_rings, n_sectors) float32, NaN where no
-    ground)``.
+    ``(N,)`` bool, points to use (others are never ground).  With
+    ``do_prefilter`` the pre-filter ``pf`` (see
+    :func:`ogmkit.kernels.prefilter.prefilter_kernel`) runs in the same pass and
+    *writes* ``keep``.  Returns ``(ground (N,) bool, ground_height (n_rings,
+    n_sectors) float32, NaN where no ground, pre-filter counts (5,), cell (N,)
+    int32, ceiling (n_cells,) float32)``: point ``i`` is ground iff ``cell[i] >=
+    0`` and its height (float32) is at most ``ceiling[cell[i]]``.  Without
+    ``label`` that last pass is left to the caller (``ground`` is all False):
+    :func:`ogmkit.kernels.raycast.ism_state_kernel` does it in its own pass.
     """
     n = points.shape[0]
     m = n_sectors // 4
@@ -158,9 +169,14 @@ def radial_ground_kernel(
     inv_ring = 1.0 / ring_m
     r2max = max_range_m * max_range_m
 
-    # ---- pass 1: bin points, per-cell min / max height
+    # ---- pass 1: (pre-filter,) bin points, per-cell min / max height
+    counts = np.zeros(5, dtype=np.int64)
     for i in range(n):
         cell[i] = -1
+        if do_prefilter:
+            code = prefilter_code(points[i, 0], points[i, 1], points[i, 2], pf)
+            counts[code] += 1
+            keep[i] = code == 0
         if not keep[i]:
             continue
         dx = points[i, 0] - cx
@@ -225,8 +241,9 @@ def radial_ground_kernel(
 
     # ---- pass 3: label points
     ground = np.zeros(n, dtype=np.bool_)
-    for i in range(n):
-        c = cell[i]
-        if c >= 0 and np.float32(points[i, 2]) <= ceiling[c]:
-            ground[i] = True
-    return ground, ground_h.reshape((n_rings, n_sectors))
+    if label:
+        for i in range(n):
+            c = cell[i]
+            if c >= 0 and np.float32(points[i, 2]) <= ceiling[c]:
+                ground[i] = True
+    return ground, ground_h.reshape((n_rings, n_sectors)), counts, cell, ceiling

@@ -1,4 +1,4 @@
-"""Numba kernels of the pre-filter and the 2D inverse sensor model.
+"""Numba kernels of the 2D inverse sensor model.
 
 Coordinates are the grid's *corner* coordinates (see :mod:`ogmkit.grid`):
 ``u = (x_max - x) / res`` (rows), ``v = (y_max - y) / res`` (cols); the grid is
@@ -37,57 +37,6 @@ import numpy as np
 from numba import njit
 
 from ogmkit.kernels.ground import sector_of
-
-
-@njit(cache=True)
-def prefilter_kernel(
-    points,
-    use_ego,
-    ex0,
-    ex1,
-    ey0,
-    ey1,
-    use_z,
-    z_lo,
-    z_hi,
-    use_range,
-    max_range,
-    cx,
-    cy,
-):
-    """Keep-mask of a sweep and the counts of what each filter removed.
-
-    Returns ``(keep, n_nonfinite, n_ego, n_height, n_range)``; filters apply in
-    that order and each count holds only the points the earlier filters kept.
-    """
-    n = points.shape[0]
-    keep = np.zeros(n, dtype=np.bool_)
-    n_bad = 0
-    n_ego = 0
-    n_z = 0
-    n_r = 0
-    r2max = max_range * max_range
-    for i in range(n):
-        x = points[i, 0]
-        y = points[i, 1]
-        z = points[i, 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
-            n_bad += 1
-            continue
-        if use_ego and x >= ex0 and x <= ex1 and y >= ey0 and y <= ey1:
-            n_ego += 1
-            continue
-        if use_z and (z < z_lo or z > z_hi):
-            n_z += 1
-            continue
-        if use_range:
-            dx = x - cx
-            dy = y - cy
-            if dx * dx + dy * dy > r2max:
-                n_r += 1
-                continue
-        keep[i] = True
-    return keep, n_bad, n_ego, n_z, n_r
 
 
 @njit(cache=True)
@@ -272,7 +221,7 @@ SQRT2 = 1.4142135623730951
 NEAR = 0.01
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def pseudo_angle(du, dv):
     """Diamond pseudo-angle of ``(du, dv)`` in ``[0, 4)``: 0 along +u, 1 along +v, ...
 
@@ -346,59 +295,67 @@ def _pass_state_cells(H, W, u0, v0, n_bins, eps):
 
 
 @njit(cache=True, inline="always")
-def _walk(flat, pos, pstep, j, base, step, k0, k1):
-    """Iterations ``k0 .. k1 - 1`` of a major-axis walk (see :func:`ism_kernel`); returns ``(j, pos)``."""
+def _mark(flat, pos, pstep, ms, j, base, step, k0, k1):
+    """Iterations ``k0 .. k1 - 1`` of a major-axis walk over the padded ``passed`` grid (flat):
+    line ``k`` starts at ``pos + k * pstep``, the minor index moves by ``ms``; marks the (one or
+    two) cells of each line as in :func:`ism_kernel`. Returns ``(j, pos)``."""
     if step >= 0.0:
         for k in range(k0, k1):
             jn = int(base + k * step)
-            idx = np.uint64(pos + j)
-            flat[idx] += 1
-            flat[idx + np.uint64(1)] += j != jn
+            idx = pos + j * ms
+            flat[idx] = 1
+            flat[idx + ms] |= np.uint8(j != jn)
             j = jn
             pos += pstep
     else:
         for k in range(k0, k1):
             jn = int(base + k * step)
-            idx = np.uint64(pos + jn)
-            flat[idx] += 1
-            flat[idx + np.uint64(1)] += j != jn
+            idx = pos + jn * ms
+            flat[idx] = 1
+            flat[idx + ms] |= np.uint8(j != jn)
             j = jn
             pos += pstep
     return j, pos
 
 
 @njit(cache=True)
-def ism_state_kernel(points, keep, ground, x_max, y_max, res, ox, oy, hits, pass_rows, pass_cols,
-                     certified, n_bins, in_lo, in_n, far2, dmin, ov_lo, ov_n):
+def ism_state_kernel(points, keep, ground, label, cell, ceiling, x_max, y_max, res, ox, oy, hits, passed, n_bins,
+                     in_lo, in_n, far2, dmin, ov_lo, ov_n):
     """Exact per-cell *state* of one sweep with less traversal (see the notes above).
 
-    Same arguments and counters as :func:`ism_kernel`, plus ``certified``
-    ``(H * W,)`` bool (out: cells proven free without stepping) and the tables
-    of :func:`_pass_state_cells`.  ``hits`` are exact counts; a cell was passed
-    iff its pass counter is positive or it is certified.  Returns ``(rays,
-    cell steps taken)``.
+    Arguments as :func:`ism_kernel`, plus ``label``: when set, ``ground`` is an output (zeros in)
+    that this pass fills from the radial segmentation's ``cell`` / ``ceiling`` (see
+    :func:`ogmkit.kernels.ground.radial_ground_kernel`; saves that kernel's last pass over the
+    points).  ``hits`` ``(H, W)`` int32 (out, exact counts), ``passed``
+    ``(H + 2, W + 2)`` uint8 zeros (out: 1 on the cells passed by at least one ray, exact on every
+    cell without a hit; the two spare rows / columns are scratch) and the tables of
+    :func:`_pass_state_cells`.  Returns ``(rays, cell steps taken)``.
     """
     H = hits.shape[0]
     W = hits.shape[1]
-    sr = pass_rows.shape[1]
-    sc = pass_cols.shape[1]
-    fr = pass_rows.reshape(-1)
-    fc = pass_cols.reshape(-1)
+    wp = passed.shape[1]
+    pflat = passed.reshape(-1)
     u0 = (x_max - ox) / res
     v0 = (y_max - oy) / res
     n_pts = points.shape[0]
     scale = n_bins / 4.0
-    # 1. the traced rays (compacted), their bins and the longest ray of each
-    #    bin (doubled for circular ranges)
-    ru = np.empty(n_pts, np.float64)
-    rv = np.empty(n_pts, np.float64)
+    # 1. the traced rays (compacted: point index, squared length, bin), the
+    #    longest ray of each bin (doubled for circular ranges), and the hits
+    ridx = np.empty(n_pts, np.int32)
+    rl2 = np.empty(n_pts, np.float64)
     rbin = np.empty(n_pts, np.int32)
-    rhit = np.empty(n_pts, np.bool_)
     best = np.zeros(2 * n_bins, np.float64)
+    hflat = hits.reshape(-1)
     n_rays = 0
     for i in range(n_pts):
         if not keep[i]:
             continue
+        if label:
+            c = cell[i]
+            gi = c >= 0 and np.float32(points[i, 2]) <= ceiling[c]
+            ground[i] = gi
+        else:
+            gi = ground[i]
         u1 = (x_max - points[i, 0]) / res
         v1 = (y_max - points[i, 1]) / res
         du = u1 - u0
@@ -407,89 +364,93 @@ def ism_state_kernel(points, keep, ground, x_max, y_max, res, ox, oy, hits, pass
         if not l2 < 1e300:  # NaN or inf: not traced
             continue
         b = min(int(pseudo_angle(du, dv) * scale), n_bins - 1)
-        ru[n_rays] = u1
-        rv[n_rays] = v1
+        ridx[n_rays] = i
+        rl2[n_rays] = l2
         rbin[n_rays] = b
-        rhit[n_rays] = not ground[i]
         n_rays += 1
         if l2 > best[b]:
             best[b] = l2
+        if not gi and u1 >= 0.0 and u1 < H and v1 >= 0.0 and v1 < W:
+            hflat[int(u1) * W + int(v1)] += 1
     for b in range(n_bins):
         best[n_bins + b] = best[b]
     # 2. certificates and safe radii
     radius = np.full(n_bins, np.inf)
-    for ci in range(H * W):
-        d = dmin[ci]
-        if d < 0.0:
-            continue
-        f2 = far2[ci] * (1.0 + 1e-12) + 1e-12
-        b0 = in_lo[ci]
-        ok = False
-        for b in range(b0, b0 + in_n[ci]):
-            if best[b] > f2:
-                ok = True
-                break
-        if ok:
-            certified[ci] = True
-            continue
-        o0 = ov_lo[ci]
-        for b in range(o0, o0 + ov_n[ci]):
-            bb = b - n_bins if b >= n_bins else b
-            if d < radius[bb]:
-                radius[bb] = d
-    # 3. origin cells (at most 4): until each has a pass, rays are walked from
-    #    their start (only their first two iterations can touch them)
+    for r in range(H):
+        for c in range(W):
+            ci = r * W + c
+            d = dmin[ci]
+            if d < 0.0:
+                continue
+            f2 = far2[ci] * (1.0 + 1e-12) + 1e-12
+            b0 = in_lo[ci]
+            ok = False
+            for b in range(b0, b0 + in_n[ci]):
+                if best[b] > f2:
+                    ok = True
+                    break
+            if ok:
+                pflat[r * wp + c] = 1
+                continue
+            if hflat[ci] > 0:  # occupied whatever the passes: needs no proof
+                continue
+            o0 = ov_lo[ci]
+            for b in range(o0, o0 + ov_n[ci]):
+                bb = b - n_bins if b >= n_bins else b
+                if d < radius[bb]:
+                    radius[bb] = d
+    # 3. origin cells (at most 4): until each is passed, rays are walked from
+    #    their start (only their first two iterations can touch them); rays are
+    #    taken in a scattered order (sweeps come sorted by azimuth, and each
+    #    origin cell is reached from its own half of the directions)
     near = np.empty(4, np.int64)
     n_near = 0
     for ci in range(H * W):
         if dmin[ci] < 0.0 and n_near < 4:
-            near[n_near] = ci
+            near[n_near] = (ci // W) * wp + ci % W
             n_near += 1
-    # rays are taken in a scattered order (sweeps come sorted by azimuth, and
-    # each origin cell is reached from its own half of the directions)
     walked = np.zeros(n_rays, np.bool_)
     prime = 7919 if n_rays % 7919 else 7907
     n_steps = 0
     for s in range(n_rays if n_near > 0 else 0):
         q = (s * prime) % n_rays
         walked[q] = True
-        n_steps += _state_walk(ru[q], rv[q], rhit[q], radius[rbin[q]], False, u0, v0, H, W, hits, fr, sr, fc, sc)
+        i = ridx[q]
+        n_steps += _state_walk((x_max - points[i, 0]) / res, (y_max - points[i, 1]) / res,
+                               radius[rbin[q]], False, u0, v0, H, W, pflat, wp)
         ok = True
         for t in range(n_near):
-            rr = near[t] // W
-            cc = near[t] - rr * W
-            if pass_rows[rr, cc] + pass_cols[cc, rr] <= 0:
+            if pflat[near[t]] == 0:
                 ok = False
         if ok:
             break
-    # 4. the other rays: those ending inside their bin's safe radius only
-    #    record their hit (branch-free); the rest are walked past it
+    # 4. the other rays: a ray shorter than its bin's safe radius touches only
+    #    resolved cells (every cell it touches holds a point of the segment,
+    #    nearer than its end) and is done; the rest are walked past the radius
+    radius2 = np.empty(n_bins, np.float64)
+    for b in range(n_bins):
+        radius2[b] = radius[b] * radius[b] * (1.0 - 1e-12) - 1e-12
     todo = np.empty(n_rays, np.int64)
     n_todo = 0
-    hflat = hits.reshape(-1)
     for t in range(n_rays):
-        u1 = ru[t]
-        v1 = rv[t]
-        inside = (u1 >= 0.0) & (u1 < H) & (v1 >= 0.0) & (v1 < W)
-        quick = inside & ((max(abs(u1 - u0), abs(v1 - v0)) + 2.0) * SQRT2 < radius[rbin[t]])
-        fresh = not walked[t]
-        cell = min(max(int(u1), 0), H - 1) * W + min(max(int(v1), 0), W - 1)
-        hflat[cell] += quick & rhit[t] & fresh
         todo[n_todo] = t
-        n_todo += (not quick) & fresh
+        n_todo += (rl2[t] >= radius2[rbin[t]]) & (not walked[t])
     for t in range(n_todo):
         r = todo[t]
-        n_steps += _state_walk(ru[r], rv[r], rhit[r], radius[rbin[r]], True, u0, v0, H, W, hits, fr, sr, fc, sc)
+        i = ridx[r]
+        n_steps += _state_walk((x_max - points[i, 0]) / res, (y_max - points[i, 1]) / res,
+                               radius[rbin[r]], True, u0, v0, H, W, pflat, wp)
     return n_rays, n_steps
 
 
 @njit(cache=True, inline="always")
-def _state_walk(u1, v1, hit, rb, near_ok, u0, v0, H, W, hits, fr, sr, fc, sc):
-    """Walk one ray (as :func:`ism_kernel`), skipping the iterations inside the safe radius ``rb``.
+def _state_walk(u1, v1, rb, near_ok, u0, v0, H, W, pflat, wp):
+    """Mark the cells of one ray (the traversal of :func:`ism_kernel`) in the padded ``passed``
+    grid ``pflat`` (row stride ``wp``), skipping the iterations inside the safe radius ``rb``.
 
-    Iterations ``k < 2`` always run unless ``near_ok`` (the origin cells are
-    passed already).  ``fr`` / ``fc``: the flat row / column pass counters, ``sr``
-    / ``sc`` their row strides.  Returns the number of cell steps taken.
+    Iterations ``k < 2`` always run unless ``near_ok`` (the origin cells are passed already).  A
+    non-ground return's own cell is marked too: it is a hit, occupied whatever its passes.
+    Returns the number of cell steps taken.
     """
     du = u1 - u0
     dv = v1 - v0
@@ -510,24 +471,24 @@ def _state_walk(u1, v1, hit, rb, near_ok, u0, v0, H, W, hits, fr, sr, fc, sc):
         ue = u0 + t * du
         ve = v0 + t * dv
     rows = abs(du) >= abs(dv)
-    if rows:
+    if rows:  # lines are rows (stride wp), the minor index is the column
         a0 = u0
         b0f = v0
         a_end = ue
         b_end = ve
         na = H
         nb = W
-        flat = fr
-        stride = sr
-    else:
+        lstride = wp
+        ms = 1
+    else:  # lines are columns, the minor index is the row
         a0 = v0
         b0f = u0
         a_end = ve
         b_end = ue
         na = W
         nb = H
-        flat = fc
-        stride = sc
+        lstride = 1
+        ms = wp
     ia0 = int(np.floor(a0))
     j = int(np.floor(b0f))
     ia_end = min(max(int(np.floor(a_end)), 0), na - 1)
@@ -541,34 +502,29 @@ def _state_walk(u1, v1, hit, rb, near_ok, u0, v0, H, W, hits, fr, sr, fc, sc):
         slope = (b_end - b0f) / (a_end - a0)
         if ia_end > ia0:
             n = ia_end - ia0
-            pstep = stride
+            pstep = lstride
             base = b0f + ((ia0 + 1) - a0) * slope
             step = slope
         else:
             n = ia0 - ia_end
-            pstep = -stride
+            pstep = -lstride
             base = b0f + (ia0 - a0) * slope
             step = -slope
-        # iterations [k_a, k_b) touch certified cells only: skipped
+        # iterations [k_a, k_b) touch resolved cells only: skipped. In
+        # iteration k the segment is within (k + 1) * sqrt(1 + slope^2) of
+        # the sensor (k_b is one iteration short of that bound, for margin)
         k_a = 0 if near_ok else (2 if n > 2 else n)
         if rb < 2.0 * (H + W):
-            k_b = max(k_a, min(n, int(rb / SQRT2 - 1e-9)))
+            k_b = max(k_a, min(n, int(rb / np.sqrt(1.0 + slope * slope) - 1.0 - 1e-9)))
         else:
             k_b = n
-        j, pos = _walk(flat, ia0 * stride, pstep, j, base, step, 0, k_a)
+        j, pos = _mark(pflat, ia0 * lstride, pstep, ms, j, base, step, 0, k_a)
         if k_b > k_a:
             j = int(base + (k_b - 1) * step)
             pos += (k_b - k_a) * pstep
-        j, pos = _walk(flat, pos, pstep, j, base, step, k_b, n)
+        j, pos = _mark(pflat, pos, pstep, ms, j, base, step, k_b, n)
         steps = k_a + n - k_b
-    lo = min(j, jb_end)
-    idx = np.uint64(ia_end * stride + lo)
-    flat[idx] += 1
-    flat[idx + np.uint64(1)] += j != jb_end
-    if inside and hit:
-        flat[np.uint64(ia_end * stride + jb_end)] -= 1
-        if rows:
-            hits[ia_end, jb_end] += 1
-        else:
-            hits[jb_end, ia_end] += 1
+    idx = ia_end * lstride + min(j, jb_end) * ms
+    pflat[idx] = 1
+    pflat[idx + ms] |= np.uint8(j != jb_end)
     return steps + 1
