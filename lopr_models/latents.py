@@ -58,13 +58,20 @@ class LatentWindowDataset(Dataset):
         seed: reproducible augmentation draws (see the module docstring).
         ogm: also return the window's OGMs (``ogm`` (T, H, W), same augmentation).
         logvar: also return the stored posterior log-variances (``logvar`` (T, C, S, S)).
+        maps, trajectory, cameras: also return the window's ``map`` (T, 3, H, W), ``trajectory``
+            (future, 3) and ``pose`` (T, 4, 4), ``camera`` (observed, V, 3, h, w) (LOPR's conditioning;
+            ``LOPRConfig.data_flags``), read from the source store through the
+            :class:`~lopr_models.data.OGMSequenceDataset` item of the same window with the same
+            augmentation (time reversal re-bases the trajectory and takes the new observed frames'
+            cameras). These items read the window's OGMs too.
     """
 
     def __init__(self, latents: str | os.PathLike | None, store: str | os.PathLike, split: str | None = None,
                  split_kind: str = "auto", scenes: Sequence[str] | None = None, observed: int = 5,
                  future: int = 15, rate_hz: float | None = 10.0, window_step: int | None = None,
                  augment: str = "none", seed: int | None = 0, ogm: bool = False, logvar: bool = False,
-                 locations: Sequence[str] = LOCATIONS):
+                 locations: Sequence[str] = LOCATIONS, maps: bool = False, trajectory: bool = False,
+                 cameras: bool = False):
         if augment not in AUGMENT_MODES:
             raise ValueError(f"augment must be one of {AUGMENT_MODES}, got {augment!r}")
         if latents is None and augment != "online":
@@ -74,7 +81,8 @@ class LatentWindowDataset(Dataset):
                                         observed=observed, future=future, rate_hz=rate_hz,
                                         window_step=window_step, location=True,
                                         augment=True if augment == "online" else False, seed=seed,
-                                        locations=locations)
+                                        locations=locations, maps=maps, trajectory=trajectory, cameras=cameras)
+        self.conditioning_modalities = bool(maps or trajectory or cameras)
         self.windows = self.index.windows
         self.observed, self.future, self.length = self.index.observed, self.index.future, self.index.length
         self.seed, self.ogm, self.logvar = seed, bool(ogm), bool(logvar)
@@ -162,10 +170,14 @@ class LatentWindowDataset(Dataset):
                              "(use augment='online')")
         want_ogm = self.ogm if ogm is None else bool(ogm)
         out: dict[str, Any] = {}
-        if self.mode == "online" or want_ogm:
+        if self.mode == "online" or want_ogm or self.conditioning_modalities:
             item = self.index.get(index, augmentation=aug)
-            out["ogm"] = item["ogm"]
+            if self.mode == "online" or want_ogm:
+                out["ogm"] = item["ogm"]
             out["location"] = item["location"]
+            for key in ("map", "trajectory", "pose", "camera"):
+                if key in item:
+                    out[key] = item[key]
         else:
             from .data import location_one_hot
             out["location"] = torch.from_numpy(location_one_hot(

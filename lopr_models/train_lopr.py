@@ -208,7 +208,8 @@ class LOPRTrainer:
         aug = batch["augmentation"].to(self.device, torch.float32)
         self.opt.zero_grad(set_to_none=True)
         with self.mp.autocast():
-            out = model.forward_train(z, loc, aug, generator=self.noise)
+            out = model.forward_train(z, loc, aug, generator=self.noise,
+                                      **model.training_conditioning(batch, self.cfg.seed, step))
         terms = lopr_loss(out, beta, self.loss_cfg, model.config.observed)
         norm = self.mp.step(terms["total"], self.opt, self.scaler, self.params, self.cfg.grad_clip)
         logs = {"lr": lr, "beta": beta}
@@ -363,7 +364,8 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
     # ---- data
     ds = LatentWindowDataset(lat_path, store, split=split, scenes=scenes, observed=m_cfg.observed,
                              future=m_cfg.future, rate_hz=t_cfg.rate_hz, window_step=t_cfg.window_step,
-                             augment=t_cfg.augment, seed=t_cfg.seed, logvar=t_cfg.sample_latents)
+                             augment=t_cfg.augment, seed=t_cfg.seed, logvar=t_cfg.sample_latents,
+                             **m_cfg.data_flags)
     if ds.latent_shape is not None and tuple(ds.latent_shape) != tuple(m_cfg.latent_shape):
         raise ValueError(f"the latents are {tuple(ds.latent_shape)}, the model's VAE-GAN gives {m_cfg.latent_shape}")
     img = m_cfg.vaegan.image_size
@@ -381,6 +383,8 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
             seed_everything(t_cfg.seed)
             model = R.create_model(name, config=m_cfg, device="cpu")
             model.load_vaegan_weights(vaegan_model)
+            if model.load_camera_weights():           # fresh runs only: a checkpoint embeds the backbone
+                note(f"DINOv2 weights loaded from {m_cfg.conditioning.camera_weights}")
             if t_cfg.normalize_latents:
                 if lat_path is not None:
                     shift, scale = latent_stats(ds)

@@ -53,24 +53,40 @@ Conditioning: ``conditioning["location"]`` ``(B, n_locations)`` one-hot over
 :data:`lopr_models.data.LOCATIONS` (missing: a zero vector, "unknown"), and
 ``conditioning["augmentation"]`` ``(B, 16)`` one-hot augmentation code (missing: identity). The
 evaluation harness passes ``location`` because the model lists it in ``conditioning_keys``.
+
+Map / planned-trajectory / camera conditioning (``LOPRConfig.conditioning``, registered variants
+``lopr_map``, ``lopr_traj``, ``lopr_cam``, ``lopr_map_traj``, ... ``lopr_map_traj_cam``): a shared
+:class:`~lopr_models.models.conditioning.ConditioningEncoder` runs once per window; its tokens are
+prepended (frame -1, after the location / augmentation tokens) to the decoder, prior and posterior
+through a per-network projection. Later windows of a sliding-window roll-out drop the cameras and
+re-express the trajectory (from ``pose``) and the map in the new current frame. See
+docs/conditioning.md, "Using conditioning with LOPR".
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..registry import register_model
 from .base import Predictor
+from .conditioning import ConditioningConfig, ConditioningEncoder
 from .vaegan import VAEGAN, VAEGANConfig
 
 __all__ = ["LOPRConfig", "LOPR", "KVCache", "CausalTransformer", "TokenEmbedding", "Dense", "sinusoidal_encoding",
-           "count_parameters"]
+           "count_parameters", "COND_INPUT_KEYS", "CONDITIONED_VARIANTS"]
+
+#: keys of ``conditioning`` dicts (``predict``, ``rollout``, ``forward_train``) read by the
+#: map / trajectory / camera conditioning (:mod:`lopr_models.models.conditioning`).
+COND_INPUT_KEYS = ("map", "trajectory", "pose", "camera", "cameras", "map_present", "trajectory_present",
+                   "cameras_present", "camera_present")
 
 
 @dataclass(frozen=True)
@@ -108,6 +124,10 @@ class LOPRConfig:
     decode_batch: int = 64
     #: the embedded VAE-GAN (encoder + decoder weights are part of the LOPR checkpoint).
     vaegan: VAEGANConfig = field(default_factory=VAEGANConfig)
+    #: map / planned trajectory / camera conditioning (:mod:`lopr_models.models.conditioning`);
+    #: None: off. A dict is converted; its missing ``d_model``, ``observed``, ``future`` and
+    #: ``ogm_embed_dim`` are taken from this config (``token_dim`` for the last).
+    conditioning: ConditioningConfig | None = None
 
     def __post_init__(self):
         if isinstance(self.vaegan, dict):
@@ -134,6 +154,25 @@ class LOPRConfig:
             raise ValueError("dropout must be in [0, 1) and min_std > 0")
         if self.num_locations < 1 or self.num_augmentations < 1:
             raise ValueError("num_locations and num_augmentations must be >= 1")
+        c = self.conditioning
+        if isinstance(c, Mapping):
+            from ..registry import config_from_dict
+            c = {"d_model": self.d_model, "observed": self.observed, "future": self.future,
+                 "ogm_embed_dim": self.token_dim, **{k: v for k, v in c.items() if not str(k).startswith("_")}}
+            c = config_from_dict(ConditioningConfig, c)
+            object.__setattr__(self, "conditioning", c)
+        if c is not None:
+            if not isinstance(c, ConditioningConfig):
+                raise TypeError(f"conditioning must be a ConditioningConfig, a dict or None, got {type(c).__name__}")
+            bad = [f"{k} {getattr(c, k)} != {getattr(self, k)}" for k in ("d_model", "observed", "future")
+                   if getattr(c, k) != getattr(self, k)]
+            if bad:
+                raise ValueError("conditioning must match the model: " + ", ".join(bad))
+            if not c.modalities:
+                raise ValueError("conditioning switches every modality off; use conditioning=None")
+            if c.use_cameras and c.ogm_embed_dim != self.token_dim:
+                raise ValueError(f"conditioning.ogm_embed_dim {c.ogm_embed_dim} must be the token size "
+                                 f"{self.token_dim} (the camera module reads the latent patch tokens)")
 
     @property
     def latent_channels(self) -> int:
@@ -164,8 +203,23 @@ class LOPRConfig:
         return self.extrapolation_context or self.observed
 
     @property
-    def num_cond_tokens(self) -> int:
+    def num_code_tokens(self) -> int:
+        """The location and augmentation tokens."""
         return int(self.use_location) + int(self.use_augmentation)
+
+    @property
+    def num_cond_tokens(self) -> int:
+        """Every token of frame index -1: location, augmentation, then the map / trajectory /
+        camera tokens of ``conditioning``."""
+        return self.num_code_tokens + (self.conditioning.num_tokens if self.conditioning is not None else 0)
+
+    @property
+    def data_flags(self) -> dict[str, bool]:
+        """The dataset modalities the conditioning needs (``OGMSequenceDataset`` / ``LatentWindowDataset``
+        keyword arguments ``maps``, ``trajectory``, ``cameras``)."""
+        c = self.conditioning
+        return {"maps": bool(c and c.use_map), "trajectory": bool(c and c.use_trajectory),
+                "cameras": bool(c and c.use_cameras)}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -303,7 +357,9 @@ class CausalTransformer(nn.Module):
 
 class TokenEmbedding(nn.Module):
     """Latent patch tokens -> ``d_model`` (linear + learned patch embedding + sinusoidal frame
-    encoding), and the conditioning tokens (linear maps of the one-hot codes + a type embedding)."""
+    encoding), and the conditioning tokens (linear maps of the one-hot codes + a type embedding;
+    with ``cfg.conditioning``, the shared conditioning encoder's tokens through this network's own
+    ``Dense(d, d)`` plus a learned per-token type embedding)."""
 
     def __init__(self, cfg: LOPRConfig):
         super().__init__()
@@ -312,10 +368,15 @@ class TokenEmbedding(nn.Module):
         self.proj = Dense(cfg.token_dim, d)
         self.patch = nn.Parameter(torch.randn(cfg.num_patches, d) * 0.02)
         self.use_location, self.use_augmentation = cfg.use_location, cfg.use_augmentation
-        self.cond_type = nn.Parameter(torch.randn(max(cfg.num_cond_tokens, 1), d) * 0.02)
+        self.cond_type = nn.Parameter(torch.randn(max(cfg.num_code_tokens, 1), d) * 0.02)
         self.location = Dense(cfg.num_locations, d, bias=False) if cfg.use_location else None
         self.augmentation = Dense(cfg.num_augmentations, d, bias=False) if cfg.use_augmentation else None
         self.register_buffer("pe", sinusoidal_encoding(torch.arange(cfg.max_frames), d), persistent=False)
+        if cfg.conditioning is not None:           # created last: the unconditioned init is unchanged
+            self.cond_proj = Dense(d, d)
+            self.cond_embed = nn.Parameter(torch.randn(cfg.conditioning.num_tokens, d) * 0.02)
+        else:
+            self.cond_proj = self.cond_embed = None
 
     def frames(self, tokens: Tensor, first_frame: int, extra: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``tokens`` ``(N, F, k, token_dim)`` of frames ``first_frame ..`` -> ``((N, F * k, d), frame
@@ -331,16 +392,22 @@ class TokenEmbedding(nn.Module):
         idx = torch.arange(first_frame, first_frame + f).repeat_interleave(k)      # CPU
         return h.reshape(n, f * k, self.d), idx
 
-    def cond(self, location: Tensor | None, augmentation: Tensor | None, n: int, device) -> tuple[Tensor, Tensor] | None:
+    def cond(self, location: Tensor | None, augmentation: Tensor | None, n: int, device,
+             tokens: Tensor | None = None) -> tuple[Tensor, Tensor] | None:
+        """The frame -1 tokens: location, augmentation, then ``tokens`` ``(n, M, d)`` (the
+        conditioning encoder's output, projected by this network's ``cond_proj``)."""
         toks = []
         if self.location is not None:
             toks.append(self.location(location))
         if self.augmentation is not None:
             toks.append(self.augmentation(augmentation))
-        if not toks:
+        parts = [torch.stack(toks, dim=1) + self.cond_type[None, :len(toks)]] if toks else []
+        if tokens is not None and self.cond_proj is not None:
+            parts.append(self.cond_proj(tokens.to(self.cond_embed.dtype)) + self.cond_embed[None])
+        if not parts:
             return None
-        h = torch.stack(toks, dim=1) + self.cond_type[None, :len(toks)]
-        return h, torch.full((len(toks),), -1, dtype=torch.long)      # CPU, like the frame indices
+        h = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
+        return h, torch.full((h.shape[1],), -1, dtype=torch.long)     # CPU, like the frame indices
 
 
 def count_parameters(module: nn.Module | None) -> int:
@@ -351,6 +418,24 @@ def count_parameters(module: nn.Module | None) -> int:
 # The model
 # --------------------------------------------------------------------------------------------------
 
+#: Registered conditioned variants: ``lopr_<modalities>`` with the modalities in token order (map,
+#: traj, cam); each is ``lopr`` with ``conditioning`` switching those on (paper-size encoders; a
+#: given config or a ``conditioning`` override replaces the variant's).
+CONDITIONED_VARIANTS: dict[str, dict[str, bool]] = {
+    "lopr_" + "_".join(tag for tag, on in zip(("map", "traj", "cam"), flags) if on):
+        {"use_map": flags[0], "use_trajectory": flags[1], "use_cameras": flags[2]}
+    for flags in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1))
+}
+CONDITIONED_VARIANTS = {k: {m: bool(v) for m, v in d.items()} for k, d in CONDITIONED_VARIANTS.items()}
+
+
+def _register_variants(cls):
+    for name, flags in CONDITIONED_VARIANTS.items():
+        register_model(name, config=LOPRConfig, conditioning=dict(flags))(cls)
+    return cls
+
+
+@_register_variants
 @register_model("lopr_deterministic", config=LOPRConfig, stochastic=False)
 @register_model("lopr", config=LOPRConfig)
 class LOPR(Predictor):
@@ -366,6 +451,10 @@ class LOPR(Predictor):
         cfg = config
         self.kv_cache = True
         self.conditioning_keys = ("location",) if cfg.use_location else ()
+        cc = cfg.conditioning
+        if cc is not None:           # what the evaluation harness must load and pass
+            self.conditioning_keys += (("map",) if cc.use_map else ()) + \
+                (("trajectory", "pose") if cc.use_trajectory else ()) + (("camera",) if cc.use_cameras else ())
         d = cfg.d_model
 
         def stack(layers: int) -> CausalTransformer:
@@ -395,6 +484,14 @@ class LOPR(Predictor):
         self.vaegan = VAEGAN(cfg.vaegan)
         self.vaegan.discriminator = None
         self.vaegan.requires_grad_(False)
+        # The map / trajectory / camera conditioning, shared by the three networks (each has its own
+        # projection in its TokenEmbedding). Never reads camera_weights: a checkpoint holds the
+        # backbone weights; see load_camera_weights. Built last: the unconditioned init is unchanged.
+        if cc is not None:
+            self.conditioning = ConditioningEncoder(cc, load_weights=False)
+            self.register_buffer("camera_pretrained", torch.zeros((), dtype=torch.bool))
+        else:
+            self.conditioning = None
 
     # ---------------------------------------------------------------------------------------------
     @property
@@ -402,8 +499,9 @@ class LOPR(Predictor):
         return self.config.stochastic
 
     def predictor_parameters(self) -> list[nn.Parameter]:
-        """The trainable parameters (everything but the frozen VAE-GAN)."""
-        return [p for n, p in self.named_parameters() if not n.startswith("vaegan.")]
+        """The trainable parameters (everything but the frozen VAE-GAN and a frozen camera backbone)."""
+        return [p for n, p in self.named_parameters() if not n.startswith("vaegan.")
+                and not (n.startswith("conditioning.camera.backbone.") and not p.requires_grad)]
 
     def parameter_counts(self) -> dict[str, int]:
         out = {"decoder": count_parameters(self.decoder) + count_parameters(self.decoder_embed)
@@ -415,7 +513,30 @@ class LOPR(Predictor):
                "vaegan_encoder": count_parameters(self.vaegan.encoder),
                "vaegan_decoder": count_parameters(self.vaegan.decoder)}
         out["predictor"] = out["decoder"] + out["prior"] + out["posterior"]
+        if self.conditioning is not None:      # (the per-network projections count in decoder / prior / posterior)
+            c = self.conditioning.parameter_counts()
+            frozen = 0 if self.config.conditioning.camera_backbone_trainable else c["camera_backbone"]
+            out["conditioning"] = c["total"] - frozen
+            out["camera_backbone_frozen"] = frozen
+            out["predictor"] += out["conditioning"]
         return out
+
+    @torch.no_grad()
+    def load_camera_weights(self, path: str | os.PathLike | None = None) -> bool:
+        """Load DINOv2 weights (``path``, default ``config.conditioning.camera_weights``; a local file,
+        never downloaded) into the camera backbone; sets the ``camera_pretrained`` buffer, which a
+        checkpoint keeps. Returns False (and does nothing) without cameras or without a path."""
+        enc = self.conditioning
+        if enc is None or enc.camera is None:
+            return False
+        path = path if path is not None else self.config.conditioning.camera_weights
+        if not path:
+            return False
+        from .dinov2 import load_dinov2
+        load_dinov2(path, enc.camera.backbone)
+        enc.camera.pretrained = True
+        self.camera_pretrained.fill_(True)
+        return True
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -486,7 +607,8 @@ class LOPR(Predictor):
         return mean + std * eps
 
     def _with_cond(self, embed: TokenEmbedding, h: Tensor, fr: Tensor, cond) -> tuple[Tensor, Tensor]:
-        c = embed.cond(*cond, h.shape[0], h.device) if cond is not None else None
+        c = embed.cond(cond[0], cond[1], h.shape[0], h.device, cond[2] if len(cond) > 2 else None) \
+            if cond is not None else None
         if c is None:
             return h, fr
         return torch.cat([c[0], h], dim=1), torch.cat([c[1], fr])
@@ -503,9 +625,98 @@ class LOPR(Predictor):
         return y[:, y.shape[1] - f * k:].reshape(n, f, k, -1)
 
     # ---------------------------------------------------------------------------------------------
+    # Map / trajectory / camera conditioning
+    # ---------------------------------------------------------------------------------------------
+    @staticmethod
+    def _trajectory_from_pose(pose: Tensor, current: int, length: int) -> Tensor | None:
+        """Positions ``(B, <= length, 3)`` of the frames after ``current`` in the ego frame of frame
+        ``current`` from relative poses ``(B, T, 4, 4)`` (any common frame); None when none is left."""
+        if pose.dim() != 4 or pose.shape[-2:] != (4, 4):
+            raise ValueError(f"pose must be (B, T, 4, 4), got {tuple(pose.shape)}")
+        if not 0 <= current < pose.shape[1] - 1:
+            return None
+        p = pose.to(torch.float64)
+        rel = torch.linalg.inv(p[:, current])[:, None] @ p[:, current + 1:current + 1 + length]
+        return rel[..., :3, 3].to(torch.float32)
+
+    def conditioning_batch(self, conditioning: Mapping | None, current: int, window: int = 0) -> dict:
+        """The :class:`~lopr_models.models.conditioning.ConditioningEncoder` inputs of one window.
+
+        ``conditioning``: the caller's dict (``map`` ``(B, T, 3, H, W)`` or ``(B, 3, H, W)``,
+        ``trajectory`` ``(B, T_F, 3)``, ``pose`` ``(B, T, 4, 4)``, ``camera`` / ``cameras``
+        ``(B, T_C, V, 3, h, w)``, ``*_present``); ``current``: the index of the window's current frame
+        (its last context frame) on the time axis of ``map`` and ``pose`` (the caller's frames: the
+        last observed one is ``T_O - 1``). Window 0 uses the inputs as given (the trajectory, else
+        one derived from ``pose``); later windows (sliding-window extrapolation) drop the cameras
+        (there are no images of predicted frames), re-express the trajectory in the new current
+        frame from ``pose`` and take the map of that frame; what is not available gives the
+        modality's absent tokens."""
+        cc = self.config.conditioning
+        cond = conditioning or {}
+        out: dict[str, Any] = {}
+        if cc.use_map:
+            m = cond.get("map")
+            if isinstance(m, Tensor) and m.dim() == 5:
+                m = m[:, current] if 0 <= current < m.shape[1] else None
+            elif window > 0:          # a single raster belongs to the first window's current frame
+                m = None
+            out["map"] = m
+        if cc.use_trajectory:
+            tr = cond.get("trajectory") if window == 0 else None
+            if tr is None and isinstance(cond.get("pose"), Tensor):
+                tr = self._trajectory_from_pose(cond["pose"], current, cc.future)
+            out["trajectory"] = tr
+        if cc.use_cameras and window == 0:
+            out["cameras"] = cond.get("cameras", cond.get("camera"))
+        for m in ("map", "trajectory") + (("cameras", "camera") if window == 0 else ()):
+            if cond.get(f"{m}_present") is not None:
+                out[f"{m}_present"] = cond[f"{m}_present"]
+        return out
+
+    def condition_tokens(self, conditioning: Mapping | None, current: int, window: int, context: Tensor,
+                         repeats: int = 1, generator: torch.Generator | None = None,
+                         drop: Mapping | None = None) -> Tensor:
+        """The shared conditioning tokens ``(N, M, d_model)`` of one window, ``N = B * repeats``:
+        computed on the ``B`` inputs once and repeated (``repeat_interleave``) for the samples.
+        ``context`` ``(N, F, k, token_dim)``: the window's context tokens (the camera module's L-OGM
+        embedding: its last frames, sample 0 of each repeat group)."""
+        enc = self.conditioning
+        n = context.shape[0]
+        if n % repeats:
+            raise ValueError(f"{n} sequences are not {repeats} repeats of a batch")
+        batch = self.conditioning_batch(conditioning, current, window)
+        if enc.camera is not None and batch.get("cameras") is not None:
+            e = context[::repeats].detach()
+            batch["ogm_embedding"] = e if e.shape[2] == self.config.conditioning.camera_slots else e.mean(2)
+        tokens = enc(batch, generator=generator, drop=drop, batch_size=n // repeats).tokens
+        return tokens.repeat_interleave(repeats, 0) if repeats > 1 else tokens
+
+    @staticmethod
+    def dropout_generator(seed: int, step: int) -> torch.Generator:
+        """The CPU generator of training step ``step``'s modality dropout: a function of (seed,
+        step) only, so a resumed run draws the same dropout as an uninterrupted one."""
+        s = int(np.random.SeedSequence([int(seed), int(step), 0x636F6E64]).generate_state(1, np.uint64)[0])
+        return torch.Generator().manual_seed(s)
+
+    def training_conditioning(self, batch: Mapping, seed: int, step: int) -> dict:
+        """Keyword arguments of :meth:`forward_train` for a training batch (``{}`` without
+        conditioning): the batch's conditioning inputs and the dropout generator of (seed, step)."""
+        if self.conditioning is None:
+            return {}
+        return {"conditioning": {k: batch[k] for k in COND_INPUT_KEYS if k in batch},
+                "cond_generator": self.dropout_generator(seed, step)}
+
+    # ---------------------------------------------------------------------------------------------
     def forward_train(self, z: Tensor, location: Tensor | None = None, augmentation: Tensor | None = None,
-                      generator: torch.Generator | None = None) -> dict[str, Tensor]:
+                      generator: torch.Generator | None = None, conditioning: Mapping | None = None,
+                      cond_generator: torch.Generator | None = None,
+                      cond_drop: Mapping | None = None) -> dict[str, Tensor]:
         """Teacher-forced pass over normalised latents ``z`` ``(B, T, C, S, S)``.
+
+        With ``config.conditioning``: ``conditioning`` holds the window's map / trajectory / pose /
+        camera inputs (see :meth:`conditioning_batch`; the window's current frame is ``observed - 1``),
+        ``cond_generator`` draws the modality dropout (training mode), ``cond_drop`` forces it
+        (``{"cameras": True}``). Missing inputs give the absent tokens.
 
         Returns ``pred`` and ``target`` ``(B, T - 1, C, S, S)`` (frames 1 .. T-1), and for the
         stochastic model ``q_mean``, ``q_std`` (posterior of ``s_1 .. s_{T-1}``), ``p_mean``,
@@ -519,6 +730,10 @@ class LOPR(Predictor):
             raise ValueError(f"{t} frames exceed the window of {cfg.max_frames} (observed + future)")
         tok = self.patchify(z)                                         # (B, T, k, D)
         cond = self._cond_inputs(b, location, augmentation, z.device, z.dtype) if cfg.num_cond_tokens else None
+        if self.conditioning is not None:
+            t_o = min(t, cfg.observed)
+            ext = self.condition_tokens(conditioning, t_o - 1, 0, tok[:, :t_o], 1, cond_generator, cond_drop)
+            cond = (*cond, ext)
         out: dict[str, Tensor] = {"target": z[:, 1:]}
         extra = None
         if cfg.stochastic:
@@ -593,16 +808,22 @@ class LOPR(Predictor):
 
     def rollout(self, z: Tensor, horizon: int, location: Tensor | None = None, augmentation: Tensor | None = None,
                 generator: torch.Generator | None = None, use_cache: bool | None = None,
-                return_info: bool = False):
+                return_info: bool = False, conditioning: Mapping | None = None, repeats: int = 1):
         """Autoregressive roll-out in latent space: normalised ``z`` ``(N, T_O, C, S, S)`` ->
         ``(N, horizon, C, S, S)``. Windows of at most ``observed + future`` frames; beyond, the last
         ``context_frames`` frames start a new window. ``return_info``: also a dict with the window
-        plan ``windows`` = [(context frames, predicted frames), ...]."""
+        plan ``windows`` = [(context frames, predicted frames), ...].
+
+        ``conditioning`` (with ``config.conditioning``): the map / trajectory / pose / camera inputs
+        of the ``B = N / repeats`` sequences (the ``N`` sequences are ``repeats`` consecutive copies of
+        each, as :meth:`predict_latents` makes them); the tokens are computed once per window
+        (:meth:`conditioning_batch` says what later windows use)."""
         cfg = self.config
         use_cache = self.kv_cache if use_cache is None else bool(use_cache)
         n = z.shape[0]
         cond = self._cond_inputs(n, location, augmentation, z.device, z.dtype) if cfg.num_cond_tokens else None
         tok = self.patchify(z)
+        current = tok.shape[1] - 1                      # the caller's index of the current frame
         if tok.shape[1] > cfg.max_frames - 1:          # keep the most recent frames that fit a window
             tok = tok[:, -(cfg.max_frames - 1):]
         preds: list[Tensor] = []
@@ -610,8 +831,12 @@ class LOPR(Predictor):
         ctx = tok
         while len(preds) < horizon:
             steps = min(horizon - len(preds), cfg.max_frames - ctx.shape[1])
+            w_cond = cond
+            if self.conditioning is not None:
+                ext = self.condition_tokens(conditioning, current + len(preds), len(plan), ctx, repeats)
+                w_cond = (*cond, ext)
             plan.append((int(ctx.shape[1]), int(steps)))
-            new = self._window(ctx, steps, cond, generator, use_cache)
+            new = self._window(ctx, steps, w_cond, generator, use_cache)
             preds += new
             allf = torch.cat([ctx, torch.stack(new, 1)], 1)
             ctx = allf[:, -cfg.context_frames:]
@@ -646,7 +871,8 @@ class LOPR(Predictor):
             z = z.repeat_interleave(k_run, 0)
             loc = loc.repeat_interleave(k_run, 0) if isinstance(loc, Tensor) else loc
             aug = aug.repeat_interleave(k_run, 0) if isinstance(aug, Tensor) else aug
-        pred = self.denormalize(self.rollout(z, horizon, loc, aug, generator, use_cache))
+        extra = {"conditioning": cond, "repeats": k_run} if self.conditioning is not None else {}
+        pred = self.denormalize(self.rollout(z, horizon, loc, aug, generator, use_cache, **extra))
         pred = pred.reshape(b, k_run, *pred.shape[1:])
         if k_run != num_samples:
             pred = pred.expand(b, num_samples, *pred.shape[2:])
