@@ -83,6 +83,15 @@ def test_kernel_equals_reference_with_origin_on_grid_lines(seed, n):
         np.testing.assert_array_equal(fast.hits, hits)
 
 
+def lidar_like_case(seed, size, on_line):
+    """``(grid, rng, origin)``: a 1/3 m grid of ``size`` cells, the sensor on a grid line (as on
+    nuScenes) or anywhere."""
+    grid = GridSpec((size, size), 1 / 3)
+    rng = np.random.default_rng(seed)
+    origin = (0.986, 0.0) if on_line else tuple(rng.uniform(-0.45, 0.45, 2) * np.array(grid.extent_m))
+    return grid, rng, origin
+
+
 def lidar_like_sweep(seed, n_az, n_beams, origin, grid):
     """Rings of ground returns, clutter and long rays, sorted by azimuth like a spinning LiDAR."""
     rng = np.random.default_rng(seed)
@@ -102,9 +111,7 @@ def lidar_like_sweep(seed, n_az, n_beams, origin, grid):
 def test_state_traversal_equals_full_traversal_on_lidar_like_sweeps(seed, n_az, n_beams, size, on_line, free_missing):
     # dense sweeps are where the certificate skips most of the work; the sensor on a grid line
     # (nuScenes) or anywhere, with and without the free rays of missing directions
-    grid = GridSpec((size, size), 1 / 3)
-    rng = np.random.default_rng(seed)
-    origin = (0.986, 0.0) if on_line else tuple(rng.uniform(-0.45, 0.45, 2) * np.array(grid.extent_m))
+    grid, _, origin = lidar_like_case(seed, size, on_line)
     pts, ground = lidar_like_sweep(seed, n_az, n_beams, origin, grid)
     full = inverse_sensor_model(pts, ground, origin, grid, counts=True, free_missing=free_missing)
     fast = inverse_sensor_model(pts, ground, origin, grid, free_missing=free_missing)
@@ -272,9 +279,7 @@ def test_fused_measure_sweep_equals_the_separate_kernels(seed, n_az, n_beams, si
     # the ISM's first pass; the results must be those of prefilter -> segment_ground -> ISM
     from ogmkit.ground import NUSCENES_EGO_BOX, prefilter, segment_ground
 
-    grid = GridSpec((size, size), 1 / 3)
-    rng = np.random.default_rng(seed)
-    origin = (0.986, 0.0) if on_line else tuple(rng.uniform(-0.45, 0.45, 2) * np.array(grid.extent_m))
+    grid, rng, origin = lidar_like_case(seed, size, on_line)
     xy, _ = lidar_like_sweep(seed, n_az, n_beams, origin, grid)
     pts = np.zeros((len(xy), 4), np.float32)
     pts[:, :2] = xy[:, :2]

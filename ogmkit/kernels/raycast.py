@@ -39,6 +39,67 @@ from numba import njit
 from ogmkit.kernels.ground import sector_of
 
 
+@njit(cache=True, inline="always")
+def _ray_lines(u0, v0, u1, v1, H, W):
+    """The line-by-line description of one ray (scalars only) shared by the traversals.
+
+    The ray runs from ``(u0, v0)`` to ``(u1, v1)``, clipped where it leaves ``[0, H] x [0, W]``.
+    Returns ``(inside, rows, ia0, j, ia_end, jb_end, n, forward, base, step, slope)``: whether the
+    return lies in the grid; whether the major axis is the rows; the start line and minor index
+    (ties resolved towards the direction of travel), the end line and minor index; the number of
+    whole lines before the end line, their direction, and the minor coordinate at the far edge of
+    line ``k`` (``base + k * step``); ``slope`` = d minor / d major.
+    """
+    du = u1 - u0
+    dv = v1 - v0
+    inside = u1 >= 0.0 and u1 < H and v1 >= 0.0 and v1 < W
+    if inside:
+        ue = u1
+        ve = v1
+    else:  # clip where the ray leaves the box [0, H] x [0, W]
+        t = 1.0
+        if du > 0.0:
+            t = min(t, (H - u0) / du)
+        elif du < 0.0:
+            t = min(t, -u0 / du)
+        if dv > 0.0:
+            t = min(t, (W - v0) / dv)
+        elif dv < 0.0:
+            t = min(t, -v0 / dv)
+        ue = u0 + t * du
+        ve = v0 + t * dv
+    rows = abs(du) >= abs(dv)
+    if rows:
+        a0, b0, a_end, b_end, na, nb = u0, v0, ue, ve, H, W
+    else:
+        a0, b0, a_end, b_end, na, nb = v0, u0, ve, ue, W, H
+    ia0 = int(np.floor(a0))
+    j = int(np.floor(b0))
+    ia_end = min(max(int(np.floor(a_end)), 0), na - 1)
+    jb_end = min(max(int(np.floor(b_end)), 0), nb - 1)
+    if a_end < a0 and a0 == ia0 and ia0 > 0:
+        ia0 -= 1
+    if b_end < b0 and b0 == j and j > 0:
+        j -= 1
+    n = 0
+    forward = True
+    base = 0.0
+    step = 0.0
+    slope = 0.0
+    if ia_end != ia0:
+        slope = (b_end - b0) / (a_end - a0)
+        if ia_end > ia0:
+            n = ia_end - ia0
+            base = b0 + ((ia0 + 1) - a0) * slope
+            step = slope
+        else:
+            n = ia0 - ia_end
+            forward = False
+            base = b0 + (ia0 - a0) * slope
+            step = -slope
+    return inside, rows, ia0, j, ia_end, jb_end, n, forward, base, step, slope
+
+
 @njit(cache=True)
 def ism_kernel(points, keep, ground, x_max, y_max, res, ox, oy, hits, pass_rows, pass_cols):
     """Accumulate hit / pass counts of one sweep.
@@ -76,63 +137,11 @@ def ism_kernel(points, keep, ground, x_max, y_max, res, ox, oy, hits, pass_rows,
         if not (np.isfinite(u1) and np.isfinite(v1)):
             continue
         n_rays += 1
-        du = u1 - u0
-        dv = v1 - v0
-        inside = u1 >= 0.0 and u1 < H and v1 >= 0.0 and v1 < W
-        if inside:
-            ue = u1
-            ve = v1
-        else:  # clip where the ray leaves the box [0, H] x [0, W]
-            t = 1.0
-            if du > 0.0:
-                t = min(t, (H - u0) / du)
-            elif du < 0.0:
-                t = min(t, -u0 / du)
-            if dv > 0.0:
-                t = min(t, (W - v0) / dv)
-            elif dv < 0.0:
-                t = min(t, -v0 / dv)
-            ue = u0 + t * du
-            ve = v0 + t * dv
-        rows = abs(du) >= abs(dv)
-        if rows:
-            a0 = u0
-            b0 = v0
-            a_end = ue
-            b_end = ve
-            na = H
-            nb = W
-            flat = fr
-            stride = sr
-        else:
-            a0 = v0
-            b0 = u0
-            a_end = ve
-            b_end = ue
-            na = W
-            nb = H
-            flat = fc
-            stride = sc
-        ia0 = int(np.floor(a0))
-        j = int(np.floor(b0))
-        ia_end = min(max(int(np.floor(a_end)), 0), na - 1)
-        jb_end = min(max(int(np.floor(b_end)), 0), nb - 1)
-        if a_end < a0 and a0 == ia0 and ia0 > 0:
-            ia0 -= 1
-        if b_end < b0 and b0 == j and j > 0:
-            j -= 1
-        if ia_end != ia0:
-            slope = (b_end - b0) / (a_end - a0)
-            if ia_end > ia0:
-                n = ia_end - ia0
-                pstep = stride
-                base = b0 + ((ia0 + 1) - a0) * slope
-                step = slope
-            else:
-                n = ia0 - ia_end
-                pstep = -stride
-                base = b0 + (ia0 - a0) * slope
-                step = -slope
+        inside, rows, ia0, j, ia_end, jb_end, n, forward, base, step, _ = _ray_lines(u0, v0, u1, v1, H, W)
+        flat = fr if rows else fc
+        stride = sr if rows else sc
+        if n > 0:
+            pstep = stride if forward else -stride
             pos = ia0 * stride
             # b stays in [0, nb] up to rounding, where int() (towards 0) is floor
             if step >= 0.0:
@@ -456,64 +465,13 @@ def _state_walk(u1, v1, rb, near_ok, u0, v0, H, W, pflat, wp):
     non-ground return's own cell is marked too: it is a hit, occupied whatever its passes.
     Returns the number of cell steps taken.
     """
-    du = u1 - u0
-    dv = v1 - v0
-    inside = u1 >= 0.0 and u1 < H and v1 >= 0.0 and v1 < W
-    if inside:
-        ue = u1
-        ve = v1
-    else:
-        t = 1.0
-        if du > 0.0:
-            t = min(t, (H - u0) / du)
-        elif du < 0.0:
-            t = min(t, -u0 / du)
-        if dv > 0.0:
-            t = min(t, (W - v0) / dv)
-        elif dv < 0.0:
-            t = min(t, -v0 / dv)
-        ue = u0 + t * du
-        ve = v0 + t * dv
-    rows = abs(du) >= abs(dv)
-    if rows:  # lines are rows (stride wp), the minor index is the column
-        a0 = u0
-        b0f = v0
-        a_end = ue
-        b_end = ve
-        na = H
-        nb = W
-        lstride = wp
-        ms = 1
-    else:  # lines are columns, the minor index is the row
-        a0 = v0
-        b0f = u0
-        a_end = ve
-        b_end = ue
-        na = W
-        nb = H
-        lstride = 1
-        ms = wp
-    ia0 = int(np.floor(a0))
-    j = int(np.floor(b0f))
-    ia_end = min(max(int(np.floor(a_end)), 0), na - 1)
-    jb_end = min(max(int(np.floor(b_end)), 0), nb - 1)
-    if a_end < a0 and a0 == ia0 and ia0 > 0:
-        ia0 -= 1
-    if b_end < b0f and b0f == j and j > 0:
-        j -= 1
+    inside, rows, ia0, j, ia_end, jb_end, n, forward, base, step, slope = _ray_lines(u0, v0, u1, v1, H, W)
+    # lines are rows (stride wp) with the column as minor index, or columns with the row
+    lstride = wp if rows else 1
+    ms = 1 if rows else wp
     steps = 0
-    if ia_end != ia0:
-        slope = (b_end - b0f) / (a_end - a0)
-        if ia_end > ia0:
-            n = ia_end - ia0
-            pstep = lstride
-            base = b0f + ((ia0 + 1) - a0) * slope
-            step = slope
-        else:
-            n = ia0 - ia_end
-            pstep = -lstride
-            base = b0f + (ia0 - a0) * slope
-            step = -slope
+    if n > 0:
+        pstep = lstride if forward else -lstride
         # iterations [k_a, k_b) touch resolved cells only: skipped. In
         # iteration k the segment is within (k + 1) * sqrt(1 + slope^2) of
         # the sensor (k_b is one iteration short of that bound, for margin)
