@@ -2,6 +2,7 @@
 
     python benchmarks/predict.py [--json] [--threads 2] [--vaegan paper|tiny|CKPT] [--runs 5]
                                  [--device auto|cpu|cuda] [--max-seconds 60]
+                                 [--conditioning none|map_traj|all]
 
 What is timed (``time.perf_counter``, CUDA synchronised, inside ``torch.inference_mode``): one call
 ``model.predict(observed, horizon=15, num_samples=K, conditioning={"location": one-hot},
@@ -16,6 +17,11 @@ wall time over the timed runs (after one warm-up run; runs stop early once a cas
 * ``stochastic``: ``lopr``, K = 1, key/value cache on; ``stochastic_nocache``: the same with
   ``model.kv_cache = False`` (the whole sequence recomputed at every step; identical outputs);
 * ``stochastic_10_samples``: ``lopr``, K = 10 in one batch.
+
+``--conditioning map_traj|all`` builds the models with the map / planned-trajectory (/ camera)
+conditioning of :mod:`lopr_models.models.conditioning` at paper size (DINOv2 ViT-S/14 with random
+weights) and passes those inputs (:func:`conditioning_inputs`); the conditioning encoder runs
+once per forecast, inside the timed call.
 
 The same cases are also timed on the latent roll-out alone (``*_latent_hz``: ``model.rollout`` on
 normalised latents, no VAE-GAN), since that is the only part the cache changes: ``cache_speedup``
@@ -76,14 +82,23 @@ def vaegan_config(spec: str):
     return model.config, model
 
 
-def build(stochastic: bool, vae_cfg, vae_model, device):
+#: ``--conditioning`` choices: the modalities switched on (paper-size encoders, random DINOv2 weights)
+CONDITIONING = {
+    "none": None,
+    "map_traj": {"use_map": True, "use_trajectory": True, "use_cameras": False},
+    "all": {"use_map": True, "use_trajectory": True, "use_cameras": True},
+}
+
+
+def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none"):
     from lopr_models import registry as R
     from lopr_models.models import lopr as _lopr  # noqa: F401  (registers the LOPR models)
     from lopr_models.models.lopr import LOPRConfig
 
     torch.manual_seed(0)
     name = "lopr" if stochastic else "lopr_deterministic"
-    model = R.create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg))
+    model = R.create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg,
+                                                   conditioning=CONDITIONING[conditioning]))
     with torch.no_grad():                      # a moving roll-out (the head is zero-initialised)
         model.out_head.weight.normal_(0, 0.02)
     if vae_model is not None:
@@ -136,15 +151,35 @@ def memory_mb(model, obs, k: int, cond, device) -> float:
     return math.nan if growth is None else (static + growth) / 2 ** 20
 
 
+def conditioning_inputs(name: str, device) -> dict:
+    """The ``conditioning`` dict of one forecast: the location, plus for conditioned models the map
+    raster of the observed and future frames (1, 20, 3, 128, 128), the poses (1, 20, 4, 4) of a
+    straight drive at 10 m/s (the planned trajectory follows from them) and six 224 x 224 camera
+    views of the 5 observed frames (1, 5, 6, 3, 224, 224)."""
+    gen = torch.Generator().manual_seed(1)
+    cond = {"location": torch.eye(12)[[0]]}
+    flags = CONDITIONING[name]
+    if flags:
+        if flags["use_map"]:
+            cond["map"] = (torch.rand(1, 20, 3, 128, 128, generator=gen) > 0.7).float()
+        if flags["use_trajectory"]:
+            pose = torch.eye(4).repeat(1, 20, 1, 1)
+            pose[0, :, 0, 3] = torch.arange(20) * 1.0
+            cond["pose"] = pose
+        if flags["use_cameras"]:
+            cond["camera"] = torch.randint(0, 256, (1, 5, 6, 3, 224, 224), generator=gen, dtype=torch.uint8)
+    return {k: v.to(device) for k, v in cond.items()}
+
+
 def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
-    stoch = build(True, vae_cfg, vae_model, device)
-    det = build(False, vae_cfg, vae_model, device)
+    stoch = build(True, vae_cfg, vae_model, device, args.conditioning)
+    det = build(False, vae_cfg, vae_model, device, args.conditioning)
     g = torch.Generator(device=device)
     obs = torch.rand(1, 5, 128, 128, generator=torch.Generator().manual_seed(0)).to(device)
-    cond = {"location": torch.eye(12)[[0]].to(device)}
+    cond = conditioning_inputs(args.conditioning, device)
     with torch.inference_mode():
         z_obs = stoch.normalize(stoch.encode_observed(obs))
-    res: dict = {"device": str(device), "parameters": stoch.parameter_counts(),
+    res: dict = {"device": str(device), "parameters": stoch.parameter_counts(), "conditioning": args.conditioning,
                  "deterministic_parameters": det.parameter_counts()["predictor"]}
     if device.type == "cpu":
         res["threads"] = torch.get_num_threads()
@@ -161,10 +196,11 @@ def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
     def latent(model, k, cache=True):
         zk = z_obs.repeat_interleave(k, 0)
         loc = cond["location"].repeat_interleave(k, 0)
+        extra = {key: v for key, v in cond.items() if key != "location"} or None
 
         def fn():
             g.manual_seed(0)
-            model.rollout(zk, 15, loc, generator=g, use_cache=cache)
+            model.rollout(zk, 15, loc, generator=g, use_cache=cache, conditioning=extra, repeats=k)
         return fn
 
     def codec():
@@ -210,6 +246,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--runs", type=int, default=5, help="timed runs per case (after one warm-up)")
     ap.add_argument("--max-seconds", type=float, default=30.0, help="stop a case's runs after this much time")
     ap.add_argument("--device", default="auto", help="auto (CPU, and CUDA when available) | cpu | cuda")
+    ap.add_argument("--conditioning", default="none", choices=sorted(CONDITIONING),
+                    help="none | map_traj | all (maps, planned trajectory and six cameras; paper-size encoders)")
     args = ap.parse_args(argv)
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
     torch.set_num_threads(args.threads)
@@ -221,7 +259,8 @@ def main(argv=None) -> dict:
         devices.append(torch.device("cuda"))
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: CUDA is not available")
-    say(f"LOPR forecast benchmark: 5 observed -> 15 predicted frames, batch 1, VAE-GAN {args.vaegan}; "
+    say(f"LOPR forecast benchmark: 5 observed -> 15 predicted frames, batch 1, VAE-GAN {args.vaegan}, "
+        f"conditioning {args.conditioning}; "
         f"torch {torch.__version__}, CPU {cpu_name()} ({args.threads} threads)")
     results = {}
     for dev in devices:
@@ -240,7 +279,7 @@ def main(argv=None) -> dict:
     if "cuda" in results:
         goals["cuda_stochastic_ge_100hz"] = results["cuda"]["stochastic_hz"] >= 100
     out = {"device": primary["device"], **{k: primary[k] for k in keys},
-           "vaegan": args.vaegan, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
+           "vaegan": args.vaegan, "conditioning": args.conditioning, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
            "parameters": primary["parameters"], "goals": goals, "results": results,
            "timed": "model.predict(observed (1, 5, 128, 128), horizon=15, num_samples=K) inside inference_mode: "
                     "VAE-GAN encode of 5 frames + latent roll-out + VAE-GAN decode of 15 * K frames; "
