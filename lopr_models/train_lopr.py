@@ -80,6 +80,12 @@ class LOPRTrainConfig:
     image_every: int = 1000        #: image grid interval (0: never)
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3      #: newest checkpoints kept (0: all)
+    #: fresh runs of a conditioned model: a LOPR checkpoint (same conditioning config) whose
+    #: conditioning encoder initialises this one (the paper trains the camera module on a short
+    #: deterministic task first); None: random init.
+    init_conditioning: str | None = None
+    #: keep the conditioning encoder fixed (no gradients) during this run.
+    freeze_conditioning: bool = False
 
     def __post_init__(self):
         from .latents import AUGMENT_MODES
@@ -385,6 +391,9 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
             model.load_vaegan_weights(vaegan_model)
             if model.load_camera_weights():           # fresh runs only: a checkpoint embeds the backbone
                 note(f"DINOv2 weights loaded from {m_cfg.conditioning.camera_weights}")
+            if t_cfg.init_conditioning:
+                n = model.load_conditioning_weights(t_cfg.init_conditioning)
+                note(f"conditioning encoder initialised from {t_cfg.init_conditioning} ({n} tensors)")
             if t_cfg.normalize_latents:
                 if lat_path is not None:
                     shift, scale = latent_stats(ds)
@@ -397,6 +406,11 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
             del vaegan_model
         else:
             model = R.load_checkpoint(ckpt, device=dev).train()
+        if t_cfg.freeze_conditioning:
+            if model.conditioning is None:
+                raise ValueError("train.freeze_conditioning: the model has no conditioning")
+            for p in model.conditioning.parameters():
+                p.requires_grad_(False)
         trainer = LOPRTrainer(model, t_cfg, l_cfg, sampler.steps_per_epoch)
         gens = {"noise": trainer.noise}
         step = 0

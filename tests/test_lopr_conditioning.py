@@ -350,6 +350,31 @@ def test_tiny_conditioned_training_runs_and_resumes_exactly(synth_store, latents
                            torch.rand(4, generator=LOPR.dropout_generator(0, 5)))
 
 
+def test_two_stage_camera_training(synth_store, latents, vaegan_ckpt, tmp_path):
+    # the paper's recipe: the conditioning (camera) module is first trained with the deterministic
+    # model, then initialises (and here stays frozen in) the stochastic one
+    cfg = _cond_run_config(tmp_path)
+    over = dict(device="cpu", progress=False)
+    det = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "det", cfg, steps=2,
+                     model_config={"stochastic": False}, **over)
+    d = json.loads(cfg.read_text())
+    d["train"].update(init_conditioning=str(det["checkpoint"]), freeze_conditioning=True)
+    cfg2 = tmp_path / "stage2.json"
+    cfg2.write_text(json.dumps(d))
+    sto = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "sto", cfg2, steps=2, **over)
+    md, ms = R.load_checkpoint(det["checkpoint"]), R.load_checkpoint(sto["checkpoint"])
+    assert ms.is_stochastic and not md.is_stochastic
+    a, b = md.conditioning.state_dict(), ms.conditioning.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)   # copied, then frozen
+    assert "initialised from" in (tmp_path / "sto" / "events.log").read_text()
+    # a model without the same encoder is refused, naming the source
+    other = R.create_model("lopr", config=tiny_config(cond={"map_grid": 1}))
+    with pytest.raises(ValueError, match="does not match"):
+        other.load_conditioning_weights(det["checkpoint"])
+    with pytest.raises(ValueError, match="no conditioning"):
+        LOPR(dataclasses.replace(tiny_config(), conditioning=None)).load_conditioning_weights(md)
+
+
 def test_lopr_eval_passes_the_conditioning(synth_store):
     from lopr_models.evaluate import evaluate
 
@@ -366,3 +391,121 @@ def test_lopr_eval_passes_the_conditioning(synth_store):
                    speed_runs=1, recon_frames=None)
     assert res[0].horizons[15].n_sequences == 2
     assert {"location", "map", "trajectory", "pose", "camera"} <= seen[0]
+
+
+# ------------------------------------------------------------------------------------------------
+# Slow: the ablation recipe of docs/conditioning.md (paper Table 3 style: trajectory / maps / cameras)
+# ------------------------------------------------------------------------------------------------
+
+#: The ablation store: synthetic nuScenes with cameras (4 Hz, stored at 112 x 112) and maps; scene
+#: index % 5 == 4 is val (manifests/synthetic_splits.json convention).
+ABLATION_STORE = {"n_scenes": 25, "seconds": 10.0, "seed": 11}
+ABLATION_CAMERA_SIZE = 112
+#: The VAE-GAN (same as the LOPR recipe's: 16 x 16 x 16 latent), trained unless a checkpoint is given.
+ABLATION_VAEGAN = {
+    "model": {"latent_channels": 16, "latent_size": 16, "base_channels": 16, "channel_mult": [1, 2, 4],
+              "norm_groups": 8, "disc_channels": 16, "disc_max_channels": 64, "disc_layers": 2, "disc_scales": 2},
+    "variant": "recon_kl_adv",
+    "loss": {"beta": 0.001, "adv_weight": 0.01, "r1_every": 8, "perceptual": "feature_matching"},
+    "train": {"steps": 1000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 500,
+              "image_every": 0, "log_every": 50, "keep_checkpoints": 1},
+}
+#: The stochastic LOPR of every row (a small one; camera rows train the tiny DINOv2 backbone from
+#: random init, as no weights can be downloaded here). Time reversal is the only augmentation
+#: (cameras are never mirrored).
+ABLATION_LOPR = {
+    "model": {"patch_grid": 2, "d_model": 132, "n_heads": 6, "n_layers": 3, "n_layers_prior": 3,
+              "n_layers_posterior": 3, "d_ff": 528, "s_dim": 32, "dropout": 0.1, "residual": True},
+    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 1, "anneal_steps": 600},
+    "train": {"steps": 800, "batch_size": 16, "lr": 5e-4, "warmup_steps": 50, "lr_schedule": "cosine",
+              "augment": "reverse", "checkpoint_every": 400, "image_every": 0, "log_every": 50,
+              "keep_checkpoints": 1},
+}
+#: The conditioning encoders of the recipe (small; the layer counts of the paper's camera module,
+#: 1 / 4 / 4, are cut to 1 / 1 / 1 for the CPU).
+ABLATION_COND = {"map_channels": [16, 32, 64], "map_grid": 2, "trajectory_hidden": 64, "camera_backbone": "tiny",
+                 "camera_backbone_trainable": True, "camera_image_size": ABLATION_CAMERA_SIZE, "camera_dim": 32,
+                 "camera_heads": 4, "camera_cross_view_layers": 1, "camera_time_layers": 1, "camera_view_grid": 1,
+                 "fusion_heads": 4}
+#: Table rows: label -> modalities (map, trajectory, cameras).
+ABLATION_ROWS = {"lopr": None, "+trajectory": (0, 1, 0), "+maps": (1, 0, 0), "+cameras": (0, 0, 1),
+                 "+trajectory +maps +cameras": (1, 1, 1)}
+
+
+def run_ablation(work: Path, say=print, quick: bool = False, vaegan: str | None = None) -> dict:
+    """The ablation: store -> VAE-GAN (or ``vaegan``, a checkpoint) -> latents -> one stochastic
+    LOPR per row -> ``lopr eval`` (best of 10, IS 5 -> 15 and 5 -> 30 on the val windows). Every
+    stage resumes / skips what ``work`` holds. ``quick``: a few steps of everything (a smoke run)."""
+    import time
+
+    from ogmkit.build import BuildConfig, build_store
+    from ogmkit.sources.base import SourceSpec
+    from ogmkit.synth.write_nuscenes import SynthConfig, generate
+
+    from lopr_models.evaluate import evaluate
+    from lopr_models.train import train_vaegan
+
+    work.mkdir(parents=True, exist_ok=True)
+    times: dict = {}
+    store = work / "data.zarr"
+    t0 = time.perf_counter()
+    if not (store / "zarr.json").exists():
+        st = dict(ABLATION_STORE, **({"n_scenes": 5, "seconds": 5.0} if quick else {}))
+        generate(work / "nuscenes", SynthConfig(**st, cameras=True))
+        build_store(SourceSpec("nuscenes", str(work / "nuscenes"), "v1.0-synth"), store,
+                    BuildConfig(camera_size=ABLATION_CAMERA_SIZE))
+    times["store_s"] = time.perf_counter() - t0
+    say(f"store: {times['store_s']:.0f} s")
+    vae_cfg = json.loads(json.dumps(ABLATION_VAEGAN))
+    lopr_cfg = json.loads(json.dumps(ABLATION_LOPR))
+    if quick:
+        vae_cfg["train"].update(steps=4, checkpoint_every=4, log_every=2)
+        lopr_cfg["train"].update(steps=3, checkpoint_every=3, log_every=1, batch_size=4)
+    (work / "vaegan.json").write_text(json.dumps(vae_cfg, indent=2))
+    (work / "lopr.json").write_text(json.dumps(lopr_cfg, indent=2))
+    t0 = time.perf_counter()
+    if vaegan is None:
+        vaegan = str(train_vaegan(store, work / "vaegan", work / "vaegan.json", device="cpu", split="train",
+                                  progress=False)["checkpoint"])
+    times["vaegan_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if not (work / "latents.zarr" / "zarr.json").exists():
+        encode_store(vaegan, store, work / "latents.zarr", dtype="float32")
+    times["encode_s"] = time.perf_counter() - t0
+    ckpts = {}
+    for label, mods in ABLATION_ROWS.items():
+        run = work / ("row_" + "".join(c for c in label if c.isalnum() or c == "_") or "lopr")
+        cond = None if mods is None else {**ABLATION_COND, "use_map": bool(mods[0]),
+                                           "use_trajectory": bool(mods[1]), "use_cameras": bool(mods[2])}
+        t0 = time.perf_counter()
+        s = train_lopr(store, work / "latents.zarr", vaegan, run, work / "lopr.json",
+                       model_config={"stochastic": True, "conditioning": cond}, split="train", device="cpu",
+                       progress=False)
+        times[f"{label}_s"] = time.perf_counter() - t0
+        ckpts[label] = s["checkpoint"]
+        say(f"{label}: {times[f'{label}_s']:.0f} s ({s['sec_per_step']:.3f} s/step)")
+    t0 = time.perf_counter()
+    labels = list(ckpts)
+    res = evaluate(store, "val", [(lab, R.load_checkpoint(ckpts[lab])) for lab in labels] + ["fixed_frame"],
+                   horizons=(15, 30), samples=2 if quick else 10, max_sequences=4 if quick else 20,
+                   batch_size=4, speed_runs=1)
+    times["eval_s"] = time.perf_counter() - t0
+    labels.append("fixed_frame")
+    out = {"is_5_15": {lab: r.horizons[15].is_mean for lab, r in zip(labels, res)},
+           "is_5_15_sem": {lab: r.horizons[15].is_sem for lab, r in zip(labels, res)},
+           "is_5_30": {lab: r.horizons[30].is_mean for lab, r in zip(labels, res)},
+           "is_5_30_sem": {lab: r.horizons[30].is_sem for lab, r in zip(labels, res)},
+           "windows": {h: res[0].horizons[h].n_sequences for h in (15, 30)},
+           "hz": {lab: r.hz for lab, r in zip(labels, res)}, "times": times}
+    say(json.dumps(out, indent=2))
+    return out
+
+
+@pytest.mark.slow
+def test_ablation_recipe(tmp_path):
+    import os
+
+    work = Path(os.environ["LOPR_ABLATION_DIR"]) if os.environ.get("LOPR_ABLATION_DIR") else tmp_path
+    res = run_ablation(work, vaegan=os.environ.get("LOPR_ABLATION_VAEGAN"))
+    for h in ("is_5_15", "is_5_30"):
+        assert all(np.isfinite(v) for v in res[h].values()), res

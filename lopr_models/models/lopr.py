@@ -501,7 +501,7 @@ class LOPR(Predictor):
     def predictor_parameters(self) -> list[nn.Parameter]:
         """The trainable parameters (everything but the frozen VAE-GAN and a frozen camera backbone)."""
         return [p for n, p in self.named_parameters() if not n.startswith("vaegan.")
-                and not (n.startswith("conditioning.camera.backbone.") and not p.requires_grad)]
+                and not (n.startswith("conditioning.") and not p.requires_grad)]
 
     def parameter_counts(self) -> dict[str, int]:
         out = {"decoder": count_parameters(self.decoder) + count_parameters(self.decoder_embed)
@@ -537,6 +537,38 @@ class LOPR(Predictor):
         enc.camera.pretrained = True
         self.camera_pretrained.fill_(True)
         return True
+
+    @torch.no_grad()
+    def load_conditioning_weights(self, source: "str | os.PathLike | LOPR", freeze: bool = False) -> int:
+        """Copy the shared conditioning encoder (map / trajectory / camera modules) from another LOPR
+        with the same conditioning config: a checkpoint directory or a model. This is the paper's
+        two-stage recipe: the camera module is first trained on a short deterministic L-OGM
+        prediction task (``lopr_deterministic`` with cameras), then used by the stochastic model.
+        ``freeze``: no gradients for the copied encoder afterwards. Returns the number of tensors."""
+        if self.conditioning is None:
+            raise ValueError("this model has no conditioning to initialise")
+        if isinstance(source, nn.Module):
+            other, where = source, type(source).__name__
+        else:
+            from ..registry import load_checkpoint
+            other, where = load_checkpoint(source), str(source)
+        if getattr(other, "conditioning", None) is None:
+            raise ValueError(f"{where}: the source model has no conditioning encoder")
+        mine, theirs = self.conditioning.state_dict(), other.conditioning.state_dict()
+        missing = sorted(set(mine) - set(theirs))
+        extra = sorted(set(theirs) - set(mine))
+        shapes = sorted(k for k in set(mine) & set(theirs) if mine[k].shape != theirs[k].shape)
+        if missing or extra or shapes:
+            raise ValueError(f"{where}: its conditioning encoder does not match this model's (missing "
+                             f"{missing[:3]}, unexpected {extra[:3]}, other shapes {shapes[:3]}); the "
+                             f"conditioning configs must agree")
+        self.conditioning.load_state_dict(theirs, strict=True)
+        if freeze:
+            for p in self.conditioning.parameters():
+                p.requires_grad_(False)
+        if getattr(other, "camera_pretrained", None) is not None and self.conditioning.camera is not None:
+            self.camera_pretrained.copy_(other.camera_pretrained)
+        return len(theirs)
 
     def train(self, mode: bool = True):
         super().train(mode)
