@@ -456,6 +456,10 @@ def test_train_cli(synth_store, latents, vaegan_ckpt, tmp_path):
 # Slow: the recipe of docs/lopr.md (synthetic store -> VAE-GAN -> latents -> LOPR -> lopr eval)
 # ------------------------------------------------------------------------------------------------
 
+#: The synthetic store of the recipe: 60 scenes x 10 s at 20 Hz (scene index % 5 == 4 is val: 12 val
+#: scenes, 48 train scenes). The first recipe (10 scenes x 12 s, 8 train scenes) gave dynamics that
+#: did not generalise to the held-out scenes (docs/lopr.md, "The synthetic recipe").
+RECIPE_STORE = {"n_scenes": 60, "seconds": 10.0, "seed": 7}
 #: The VAE-GAN of the recipe: a 16 x 16 x 16 latent (three halvings). The paper's 64 x 4 x 4 latent
 #: does not reconstruct the synthetic maps' thin structures within a CPU budget (a 16 x 8 x 8 one
 #: reached IS_recon 13.8 after 1500 steps, 18 min, against 3.9 for the fixed frame at k = 1).
@@ -470,16 +474,21 @@ RECIPE_VAEGAN = {
 RECIPE_LOPR = {
     "model": {"patch_grid": 2, "d_model": 132, "n_heads": 6, "n_layers": 3, "n_layers_prior": 3,
               "n_layers_posterior": 3, "d_ff": 528, "s_dim": 32, "dropout": 0.1, "residual": True},
-    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 10, "anneal_steps": 1000},
-    "train": {"steps": 1500, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
-              "augment": "reverse", "checkpoint_every": 250, "image_every": 500, "log_every": 50,
+    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 1, "anneal_steps": 1000},
+    "train": {"steps": 2000, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
+              "augment": "reverse", "checkpoint_every": 500, "image_every": 1000, "log_every": 50,
               "keep_checkpoints": 2},
 }
+#: val windows scored (evenly spread over the val windows), best of RECIPE_SAMPLES.
+RECIPE_WINDOWS = 30
+RECIPE_SAMPLES = 10
 
 
 def run_recipe(work: Path, say=print) -> dict:
     """The recipe; every stage resumes / skips what ``work`` already holds (set LOPR_RECIPE_DIR to keep
-    it between runs). Returns the figures (best-of-10 IS 5 -> 15 on the val split, 30 windows)."""
+    it between runs). Returns the figures (best-of-10 IS 5 -> 15 on the val split, RECIPE_WINDOWS
+    windows) of ``lopr``, ``lopr_deterministic``, ``vaegan_fixed_frame`` (a LOPR with its zero-initialised
+    residual head, untrained: decode(encode(last observed frame))) and ``fixed_frame``."""
     from ogmkit.build import BuildConfig, build_store
     from ogmkit.sources.base import SourceSpec
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
@@ -492,42 +501,62 @@ def run_recipe(work: Path, say=print) -> dict:
     times = {}
     t0 = time.perf_counter()
     store = work / "data.zarr"
-    if not (store / "zarr.json").exists():      # 10 scenes x 12 s at 20 Hz; val = synth-0004, synth-0009
-        generate(work / "nuscenes", SynthConfig(n_scenes=10, seconds=12.0, seed=7, cameras=False))
+    if not (store / "zarr.json").exists():
+        generate(work / "nuscenes", SynthConfig(**RECIPE_STORE, cameras=False))
         build_store(SourceSpec("nuscenes", str(work / "nuscenes"), "v1.0-synth"), store, BuildConfig())
     times["store_s"] = time.perf_counter() - t0
+    say(f"store: {times['store_s']:.0f} s")
     for name, cfg in (("vaegan.json", RECIPE_VAEGAN), ("lopr.json", RECIPE_LOPR)):
         (work / name).write_text(json.dumps(cfg, indent=2))
     t0 = time.perf_counter()
     vae = train_vaegan(store, work / "vaegan", work / "vaegan.json", device="cpu", split="train", progress=False)
     times["vaegan_s"] = time.perf_counter() - t0
     rec = reconstruction_is(vae["checkpoint"], store, scenes=["synth-0004"], max_frames=40)
-    say(f"VAE-GAN: IS_recon {rec['is_recon']:.2f} (fixed frame at k=1: {rec['is_fixed_frame']:.2f})")
+    say(f"VAE-GAN: {times['vaegan_s']:.0f} s, IS_recon {rec['is_recon']:.2f} (fixed frame at k=1: "
+        f"{rec['is_fixed_frame']:.2f})")
     t0 = time.perf_counter()
-    encode_store(vae["checkpoint"], store, work / "latents.zarr", dtype="float32")
+    if not (work / "latents.zarr" / "zarr.json").exists():
+        encode_store(vae["checkpoint"], store, work / "latents.zarr", dtype="float32")
     times["encode_s"] = time.perf_counter() - t0
     ckpts = {}
-    for name, stochastic in (("lopr", True), ("lopr_deterministic", False)):
+    for name, stochastic, steps in (("lopr", True, None), ("lopr_deterministic", False, None),
+                                    ("vaegan_fixed_frame", False, 0)):
         t0 = time.perf_counter()
         s = train_lopr(store, work / "latents.zarr", vae["checkpoint"], work / name, work / "lopr.json",
-                       model_config={"stochastic": stochastic}, split="train", device="cpu", progress=False)
+                       model_config={"stochastic": stochastic}, split="train", device="cpu", progress=False,
+                       steps=steps)
         times[f"{name}_s"] = time.perf_counter() - t0
         ckpts[name] = s["checkpoint"]
+        say(f"{name}: {times[f'{name}_s']:.0f} s ({s['sec_per_step']:.3f} s/step)")
+    names = ["lopr", "lopr_deterministic", "vaegan_fixed_frame", "fixed_frame"]
     t0 = time.perf_counter()
-    res = evaluate(store, "val", [ckpts["lopr"], ckpts["lopr_deterministic"], "fixed_frame"], horizons=(15,),
-                   samples=10, max_sequences=30, batch_size=4, speed_runs=1)
+    res = evaluate(store, "val", [ckpts[n] for n in names[:3]] + ["fixed_frame"], horizons=(15,),
+                   samples=RECIPE_SAMPLES, max_sequences=RECIPE_WINDOWS, batch_size=4, speed_runs=1)
     times["eval_s"] = time.perf_counter() - t0
-    names = ["lopr", "lopr_deterministic", "fixed_frame"]
     out = {"is_5_15": {n: r.horizons[15].is_mean for n, r in zip(names, res)},
            "is_5_15_sem": {n: r.horizons[15].is_sem for n, r in zip(names, res)},
-           "is_recon": rec["is_recon"], "times": times}
+           "is_curve": {n: [round(float(v), 2) for v in r.horizons[15].is_curve_mean] for n, r in zip(names, res)},
+           "windows": res[0].horizons[15].n_sequences, "is_recon": rec["is_recon"],
+           "is_recon_fixed_frame": rec["is_fixed_frame"], "times": times}
     say(json.dumps(out, indent=2))
     return out
 
 
+def test_recipe_l1_reconstruction_term():
+    """The recipe's ``loss.recon = "l1"``: the per-number mean absolute error (KL term unchanged)."""
+    g = torch.Generator().manual_seed(0)
+    out = {"pred": torch.randn(2, 4, 3, 2, 2, generator=g), "target": torch.randn(2, 4, 3, 2, 2, generator=g)}
+    l1 = lopr_loss(out, 0.0, LOPRLossConfig(recon="l1"))
+    l2 = lopr_loss(out, 0.0, LOPRLossConfig())
+    assert torch.allclose(l1["recon"], (out["pred"] - out["target"]).abs().mean())
+    assert torch.allclose(l2["recon"], (out["pred"] - out["target"]).pow(2).mean())
+    with pytest.raises(ValueError, match="recon"):
+        LOPRLossConfig(recon="huber")
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured once (docs/lopr.md): best-of-10 IS 5->15 27.4 for LOPR against "
-                                        "23.4 for the fixed frame on the val scenes: not yet below it")
+@pytest.mark.xfail(strict=False, reason="measured (docs/lopr.md): best-of-10 IS 5->15 35.50 for LOPR "
+                                        "against 34.64 for the fixed frame on 30 val windows: not yet below it")
 def test_recipe_beats_fixed_frame(tmp_path):
     import os
 

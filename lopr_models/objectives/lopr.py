@@ -4,7 +4,8 @@ For a window of normalised latents ``z_0 .. z_{T-1}`` the model predicts ``z_t``
 from ``z_<t`` and ``s_<=t`` (``s_t`` drawn from the posterior ``q(s_t | z_<=t)`` in training). The
 negative ELBO, per frame, with a Gaussian likelihood of fixed variance, is::
 
-    recon_t = sum_j (z_t[j] - zhat_t[j])^2 / D               (D = C * S * S latent numbers)
+    recon_t = sum_j (z_t[j] - zhat_t[j])^2 / D               (D = C * S * S latent numbers;
+                                                              |z_t[j] - zhat_t[j]| with recon="l1")
     kl_t    = sum_i KL(q(s_t[i]) || p(s_t[i])) / D            (p: the learned prior p(s_t | z_<t))
     loss    = mean_t recon_t + beta * mean_t kl_t             (t over the ``frames`` selection)
 
@@ -25,9 +26,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["LOPRLossConfig", "KLSchedule", "gaussian_kl", "lopr_loss", "FRAME_CHOICES"]
+__all__ = ["LOPRLossConfig", "KLSchedule", "gaussian_kl", "lopr_loss", "FRAME_CHOICES", "RECON_CHOICES"]
 
 FRAME_CHOICES = ("all", "future")
+RECON_CHOICES = ("l2", "l1")
 
 
 @dataclass(frozen=True)
@@ -43,10 +45,16 @@ class LOPRLossConfig:
     frames: str = "all"
     #: nats of KL per frame and latent number below which the KL is not penalised (0: off).
     free_bits: float = 0.0
+    #: reconstruction term: ``l2`` (squared error, Gaussian likelihood: the paper) or ``l1`` (absolute
+    #: error, Laplace likelihood: a per-number median, which keeps uncertain latent numbers at their
+    #: last value instead of shrinking every number towards the mean).
+    recon: str = "l2"
 
     def __post_init__(self):
         if self.frames not in FRAME_CHOICES:
             raise ValueError(f"frames must be one of {FRAME_CHOICES}, got {self.frames!r}")
+        if self.recon not in RECON_CHOICES:
+            raise ValueError(f"recon must be one of {RECON_CHOICES}, got {self.recon!r}")
         if self.beta_start < 0 or self.beta_end < 0 or self.warmup_epochs < 0 or self.anneal_steps < 0:
             raise ValueError("beta_start, beta_end, warmup_epochs and anneal_steps must be >= 0")
         if self.free_bits < 0:
@@ -94,7 +102,8 @@ def lopr_loss(out: dict, beta: float, cfg: LOPRLossConfig = LOPRLossConfig(), ob
         raise ValueError(f"no frame to score: the window has {out['pred'].shape[1] + 1} frames and "
                          f"{observed} are observed")
     d = pred[0, 0].numel()
-    recon = (pred - target).pow(2).flatten(2).sum(-1).mean() / d
+    err = (pred - target).abs() if cfg.recon == "l1" else (pred - target).pow(2)
+    recon = err.flatten(2).sum(-1).mean() / d
     terms = {"recon": recon}
     total = recon
     if "q_mean" in out:
