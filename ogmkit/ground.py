@@ -278,11 +278,22 @@ def ransac_ground(
         return ground, None
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[cand]))
     o3d.utility.random.seed(int(prm["seed"]))
-    plane, _ = pcd.segment_plane(
-        distance_threshold=float(prm["distance_m"]),
-        ransac_n=3,
-        num_iterations=int(prm["iterations"]),
-    )
+    # open3d runs the RANSAC iterations on several threads, and then a seed no longer fixes the
+    # result (seen: flat-ground F1 0.944 / 0.975 / 0.986 from run to run once torch had set two
+    # OpenMP threads); one thread makes it a function of the seed
+    threads = getattr(o3d.utility, "get_max_threads", None)
+    prev = threads() if threads is not None else None
+    if prev is not None:
+        o3d.utility.set_max_threads(1)
+    try:
+        plane, _ = pcd.segment_plane(
+            distance_threshold=float(prm["distance_m"]),
+            ransac_n=3,
+            num_iterations=int(prm["iterations"]),
+        )
+    finally:
+        if prev is not None:
+            o3d.utility.set_max_threads(prev)
     plane = np.asarray(plane, dtype=np.float64).reshape(4)
     nrm = np.linalg.norm(plane[:3])
     if not nrm > 0:
