@@ -44,3 +44,35 @@ def synth_store(synth_nuscenes, tmp_path_factory) -> Path:
     reports = build_store(SourceSpec("nuscenes", str(synth_nuscenes), "v1.0-synth"), out, BuildConfig())
     assert [r.status for r in reports] == ["built", "built"], reports
     return out
+
+
+def tiny_vaegan_config():
+    """``configs/vaegan_tiny.json`` with feature-matching perceptual loss (no LPIPS weights here)."""
+    import dataclasses
+
+    from lopr_models.train import load_vaegan_config
+
+    m, _ = load_vaegan_config(REPO / "configs" / "vaegan_tiny.json")
+    return dataclasses.replace(m, loss=dataclasses.replace(m.loss, perceptual="feature_matching"))
+
+
+@pytest.fixture(scope="session")
+def vaegan_ckpt(tmp_path_factory) -> Path:
+    """An untrained tiny VAE-GAN checkpoint (seed 0; the mechanics do not need a trained one)."""
+    import torch
+
+    from lopr_models import registry as R
+
+    torch.manual_seed(0)
+    v = R.create_model("vaegan", config=tiny_vaegan_config())
+    return R.save_checkpoint(v, tmp_path_factory.mktemp("vaegan") / "ckpt")
+
+
+@pytest.fixture(scope="session")
+def latents(vaegan_ckpt, synth_store, tmp_path_factory) -> Path:
+    """``synth_store`` encoded by ``vaegan_ckpt`` (float32)."""
+    from lopr_models.encode import encode_store
+
+    out = tmp_path_factory.mktemp("latents") / "lat.zarr"
+    encode_store(vaegan_ckpt, synth_store, out, dtype="float32")
+    return out

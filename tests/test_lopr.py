@@ -14,25 +14,19 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from conftest import tiny_vaegan_config
 from lopr_models import registry as R
 from lopr_models.cli_lopr import app as lopr_app
 from lopr_models.encode import encode_store
 from lopr_models.latents import LatentWindowDataset, WindowSampler, latent_stats
 from lopr_models.models.lopr import LOPR, LOPRConfig, sinusoidal_encoding
-from lopr_models.models.vaegan import VAEGANConfig
 from lopr_models.objectives.lopr import KLSchedule, LOPRLossConfig, gaussian_kl, lopr_loss
-from lopr_models.train import CSVLogger, load_vaegan_config
+from lopr_models.train import CSVLogger
 from lopr_models.train_lopr import check_latents_match, load_lopr_config, train_lopr
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "lopr_tiny.json"
 PAPER = REPO / "configs" / "lopr_paper.json"
-VAEGAN_TINY = REPO / "configs" / "vaegan_tiny.json"
-
-
-def tiny_vaegan_config() -> VAEGANConfig:
-    m, _ = load_vaegan_config(VAEGAN_TINY)
-    return dataclasses.replace(m, loss=dataclasses.replace(m.loss, perceptual="feature_matching"))
 
 
 def tiny_config(**over) -> LOPRConfig:
@@ -70,21 +64,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def vaegan_ckpt(tmp_path_factory) -> Path:
-    """An untrained tiny VAE-GAN checkpoint (the mechanics do not need a trained one)."""
-    torch.manual_seed(0)
-    v = R.create_model("vaegan", config=tiny_vaegan_config())
-    return R.save_checkpoint(v, tmp_path_factory.mktemp("vaegan") / "ckpt")
-
-
-@pytest.fixture(scope="module")
-def latents(vaegan_ckpt, synth_store, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("latents") / "lat.zarr"
-    encode_store(vaegan_ckpt, synth_store, out, dtype="float32")
-    return out
 
 
 @pytest.fixture(scope="module")

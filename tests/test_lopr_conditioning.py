@@ -12,20 +12,19 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import tiny_vaegan_config
 from lopr_models import registry as R
 from lopr_models.data import OGMSequenceDataset
 from lopr_models.encode import encode_store
 from lopr_models.latents import LatentWindowDataset
 from lopr_models.models.conditioning import ConditioningConfig
 from lopr_models.models.lopr import CONDITIONED_VARIANTS, LOPR, LOPRConfig
-from lopr_models.models.vaegan import VAEGANConfig
-from lopr_models.train import load_vaegan_config, seed_everything
+from lopr_models.train import seed_everything
 from lopr_models.train_lopr import load_lopr_config, train_lopr
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "lopr_tiny.json"
 COND_TINY = REPO / "configs" / "lopr_cond_tiny.json"
-VAEGAN_TINY = REPO / "configs" / "vaegan_tiny.json"
 
 B, T_O, T_F = 2, 5, 15
 COND_TINY_FIELDS = dict(map_channels=(8, 16), map_grid=2, trajectory_hidden=32, camera_backbone="tiny",
@@ -38,11 +37,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-def tiny_vaegan_config() -> VAEGANConfig:
-    m, _ = load_vaegan_config(VAEGAN_TINY)
-    return dataclasses.replace(m, loss=dataclasses.replace(m.loss, perceptual="feature_matching"))
 
 
 def tiny_config(map=True, traj=True, cam=True, **over) -> LOPRConfig:
@@ -285,20 +279,6 @@ def test_checkpoint_round_trip_rebuilds_the_conditioned_model(tmp_path):
 # ------------------------------------------------------------------------------------------------
 # Data and training
 # ------------------------------------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def vaegan_ckpt(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    v = R.create_model("vaegan", config=tiny_vaegan_config())
-    return R.save_checkpoint(v, tmp_path_factory.mktemp("vaegan_c") / "ckpt")
-
-
-@pytest.fixture(scope="module")
-def latents(vaegan_ckpt, synth_store, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("latents_c") / "lat.zarr"
-    encode_store(vaegan_ckpt, synth_store, out, dtype="float32")
-    return out
-
 
 def test_latent_windows_carry_the_conditioning(latents, synth_store):
     ds = LatentWindowDataset(latents, synth_store, augment="reverse", seed=0, maps=True, trajectory=True,
