@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import tempfile
 import time
@@ -26,16 +25,7 @@ import torch
 from torch import nn
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
+from _common import cpu_name  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
 
 def build_synthetic(root: Path, seconds: float) -> tuple[Path, float]:
     from ogmkit.build import BuildConfig, build_store

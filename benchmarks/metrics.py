@@ -13,7 +13,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import statistics
 import time
 
@@ -25,22 +24,13 @@ from scipy.ndimage import gaussian_filter
 from lopr_models import metrics as M
 
 
+from _common import cpu_name  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
+
 def ogm_like(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
     """Grids with all three classes in blobs (the kernel's cost does not depend on content)."""
     x = gaussian_filter(rng.random((n, size, size)), sigma=(0, 2, 2))
     x = (x - x.mean()) / x.std()
     return np.clip(0.5 + 0.35 * x, 0, 1).astype(np.float32)
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _time(fn, repeats: int) -> list[float]:
