@@ -808,52 +808,89 @@ def train_vaegan(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
             logger.flush()
             return path
 
-        t_session = time.perf_counter()
-        times: list[float] = []
-        last: dict = {}
-        last_ckpt = ckpt
-        done_here = 0
-        try:
-            while step < total:
-                t0 = time.perf_counter()
-                epoch = sampler.epoch
-                x = torch.from_numpy(sampler.next_batch())[:, None]
-                x = augment_frames(x, t_cfg.augment, aug_gen).to(dev, non_blocking=True)
-                logs = trainer.step(x, step)
-                if not all(math.isfinite(v) for v in logs.values()):
-                    bad = {k: v for k, v in logs.items() if not math.isfinite(v)}
-                    note(f"non-finite loss at step {step + 1}: {bad}; stopping (last checkpoint: {last_ckpt})")
-                    raise FloatingPointError(f"non-finite loss at step {step + 1}: {bad}")
-                step += 1
-                done_here += 1
-                if dev.type == "cuda":
-                    torch.cuda.synchronize(dev)
-                dt = time.perf_counter() - t0
-                times.append(dt)
-                last = logs
-                logger.log({"step": step, "epoch": epoch, **logs, "sec": dt})
-                bar.update(step, {k: logs[k] for k in _PROGRESS_KEYS if k in logs})
-                if t_cfg.image_every and (step % t_cfg.image_every == 0 or step == total):
-                    _write_images(model, x[: t_cfg.num_images], run.images / f"step_{step:08d}.png")
-                stop = stop_after is not None and done_here >= stop_after
-                if step % t_cfg.checkpoint_every == 0 or step == total or stop:
-                    last_ckpt = save(step)
-                if stop:
-                    break
-            if last_ckpt is None:   # nothing to train (steps = 0): still leave a checkpoint
-                last_ckpt = save(step)
-        finally:
-            bar.close()
-            logger.close()
-        elapsed = time.perf_counter() - t_session
-        med = float(np.median(times)) if times else float("nan")
-        note(f"session done: step {step}/{total}, {done_here} steps in {elapsed:.1f} s "
-             f"({med:.3f} s/step median), checkpoint {last_ckpt}")
-        return {"step": step, "checkpoint": str(last_ckpt), "run_dir": str(run.path), "seconds": elapsed,
-                "sec_per_step": med, "last": last, "perceptual": m_cfg.loss.perceptual,
-                "variant": m_cfg.loss.variant}
+        def next_batch(_step: int):
+            epoch = sampler.epoch
+            x = torch.from_numpy(sampler.next_batch())[:, None]
+            return epoch, augment_frames(x, t_cfg.augment, aug_gen).to(dev, non_blocking=True)
+
+        loop = run_loop(step, total, next_batch, trainer.step, save, logger, bar, dev, note,
+                        checkpoint_every=t_cfg.checkpoint_every, image_every=t_cfg.image_every,
+                        write_images=lambda n, x: _write_images(model, x[: t_cfg.num_images],
+                                                                run.images / f"step_{n:08d}.png"),
+                        progress_keys=_PROGRESS_KEYS, stop_after=stop_after, last_checkpoint=ckpt)
+        return {"step": loop.step, "checkpoint": str(loop.checkpoint), "run_dir": str(run.path),
+                "seconds": loop.seconds, "sec_per_step": loop.sec_per_step, "last": loop.last,
+                "perceptual": m_cfg.loss.perceptual, "variant": m_cfg.loss.variant}
     finally:
         torch.use_deterministic_algorithms(prev_det)
+
+
+@dataclass
+class LoopResult:
+    """What :func:`run_loop` did: the final step, the last checkpoint written, the session's wall time,
+    the median step time and the first and last step's logged values."""
+
+    step: int
+    checkpoint: Path | None
+    seconds: float
+    sec_per_step: float
+    first: dict
+    last: dict
+
+
+def run_loop(step: int, total: int, next_batch: Callable[[int], tuple[int, Any]],
+             train_step: Callable[[Any, int], dict], save: Callable[[int], Path], logger: "CSVLogger",
+             bar: "Progress", device: torch.device, note: Callable[[str], None], *, checkpoint_every: int,
+             image_every: int = 0, write_images: Callable[[int, Any], None] | None = None,
+             progress_keys: Sequence[str] = (), stop_after: int | None = None,
+             last_checkpoint: Path | None = None) -> LoopResult:
+    """The bookkeeping shared by the trainers: step from ``step`` to ``total`` (``next_batch(step)``
+    gives ``(epoch, batch)``, ``train_step(batch, step)`` the logged floats), stop on a non-finite loss
+    (naming the last checkpoint), log a CSV row and the progress bar per step, write images every
+    ``image_every`` steps, checkpoint (``save(step)``) every ``checkpoint_every`` steps, at the end and
+    after ``stop_after`` steps of this session; with nothing to train, still leave a checkpoint.
+    Closes ``bar`` and ``logger`` and notes the session's figures."""
+    t_session = time.perf_counter()
+    times: list[float] = []
+    first: dict = {}
+    last: dict = {}
+    done_here = 0
+    try:
+        while step < total:
+            t0 = time.perf_counter()
+            epoch, batch = next_batch(step)
+            logs = train_step(batch, step)
+            if not all(math.isfinite(v) for v in logs.values()):
+                bad = {k: v for k, v in logs.items() if not math.isfinite(v)}
+                note(f"non-finite loss at step {step + 1}: {bad}; stopping (last checkpoint: {last_checkpoint})")
+                raise FloatingPointError(f"non-finite loss at step {step + 1}: {bad}")
+            step += 1
+            done_here += 1
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            dt = time.perf_counter() - t0
+            times.append(dt)
+            first = first or logs
+            last = logs
+            logger.log({"step": step, "epoch": epoch, **logs, "sec": dt})
+            bar.update(step, {k: logs[k] for k in progress_keys if k in logs})
+            if write_images is not None and image_every and (step % image_every == 0 or step == total):
+                write_images(step, batch)
+            stop = stop_after is not None and done_here >= stop_after
+            if step % checkpoint_every == 0 or step == total or stop:
+                last_checkpoint = save(step)
+            if stop:
+                break
+        if last_checkpoint is None:   # nothing to train (steps = 0): still leave a checkpoint
+            last_checkpoint = save(step)
+    finally:
+        bar.close()
+        logger.close()
+    elapsed = time.perf_counter() - t_session
+    med = float(np.median(times)) if times else float("nan")
+    note(f"session done: step {step}/{total}, {done_here} steps in {elapsed:.1f} s "
+         f"({med:.3f} s/step median), checkpoint {last_checkpoint}")
+    return LoopResult(step, last_checkpoint, elapsed, med, first, last)
 
 
 def _count(module) -> int:

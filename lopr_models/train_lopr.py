@@ -43,7 +43,7 @@ import torch
 from . import registry as R
 from .objectives.lopr import KLSchedule, LOPRLossConfig, lopr_loss
 from .train import (ConfigMismatch, CSVLogger, MixedPrecision, Progress, RunDir, capture_rng_state, resolve_device,
-                    restore_rng_state, save_image_grid, seed_everything)
+                    restore_rng_state, run_loop, save_image_grid, seed_everything)
 
 __all__ = ["LOPRTrainConfig", "load_lopr_config", "LOPRTrainer", "train_lopr", "check_latents_match",
            "LR_SCHEDULES"]
@@ -451,52 +451,18 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
             logger.flush()
             return path
 
-        t_session = time.perf_counter()
-        times: list[float] = []
-        first: dict = {}
-        last: dict = {}
-        last_ckpt = ckpt
-        done_here = 0
-        try:
-            while step < total:
-                t0 = time.perf_counter()
-                picks = sampler.next_batch()
-                epoch = picks[0][1]
-                batch = collate([ds.get(i, epoch=e) for i, e in picks])
-                logs = trainer.step(batch, step)
-                if not all(math.isfinite(v) for v in logs.values()):
-                    bad = {k: v for k, v in logs.items() if not math.isfinite(v)}
-                    note(f"non-finite loss at step {step + 1}: {bad}; stopping (last checkpoint: {last_ckpt})")
-                    raise FloatingPointError(f"non-finite loss at step {step + 1}: {bad}")
-                step += 1
-                done_here += 1
-                if dev.type == "cuda":
-                    torch.cuda.synchronize(dev)
-                dt = time.perf_counter() - t0
-                times.append(dt)
-                if not first:
-                    first = logs
-                last = logs
-                logger.log({"step": step, "epoch": epoch, **logs, "sec": dt})
-                bar.update(step, {k: logs[k] for k in _PROGRESS_KEYS if k in logs})
-                if t_cfg.image_every and (step % t_cfg.image_every == 0 or step == total):
-                    _write_images(model, ds, run.images / f"step_{step:08d}.png", t_cfg.seed)
-                stop = stop_after is not None and done_here >= stop_after
-                if step % t_cfg.checkpoint_every == 0 or step == total or stop:
-                    last_ckpt = save(step)
-                if stop:
-                    break
-            if last_ckpt is None:
-                last_ckpt = save(step)
-        finally:
-            bar.close()
-            logger.close()
-        elapsed = time.perf_counter() - t_session
-        med = float(np.median(times)) if times else float("nan")
-        note(f"session done: step {step}/{total}, {done_here} steps in {elapsed:.1f} s "
-             f"({med:.3f} s/step median), checkpoint {last_ckpt}")
-        return {"step": step, "checkpoint": str(last_ckpt), "run_dir": str(run.path), "seconds": elapsed,
-                "sec_per_step": med, "last": last, "first": first, "model": name, "parameters": counts}
+        def next_batch(_step: int):
+            picks = sampler.next_batch()
+            return picks[0][1], collate([ds.get(i, epoch=e) for i, e in picks])
+
+        loop = run_loop(step, total, next_batch, trainer.step, save, logger, bar, dev, note,
+                        checkpoint_every=t_cfg.checkpoint_every, image_every=t_cfg.image_every,
+                        write_images=lambda n, _b: _write_images(model, ds, run.images / f"step_{n:08d}.png",
+                                                                 t_cfg.seed),
+                        progress_keys=_PROGRESS_KEYS, stop_after=stop_after, last_checkpoint=ckpt)
+        return {"step": loop.step, "checkpoint": str(loop.checkpoint), "run_dir": str(run.path),
+                "seconds": loop.seconds, "sec_per_step": loop.sec_per_step, "last": loop.last,
+                "first": loop.first, "model": name, "parameters": counts}
     finally:
         torch.use_deterministic_algorithms(prev_det)
 
