@@ -17,17 +17,17 @@ from typing import Annotated, Optional
 
 import typer
 
+from .cli_options import (DeviceOption, QuietOption, ResumeOption, RunDirOption, SceneOption,
+                          SplitOption, StepsOption, fail)
+
 __all__ = ["train_lopr", "predict", "app"]
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 def train_lopr(
     data: Annotated[Path, typer.Option("--data", help="The L-OGM store the latents were encoded from.")],
-    out: Annotated[Path, typer.Option("--out", help="Run directory (checkpoints, log.csv, images).")],
+    out: RunDirOption,
     latents: Annotated[Optional[Path], typer.Option(
         "--latents", help="LATENTS.zarr written by `lopr encode` from --data (optional with train.augment "
                           "'online').")] = None,
@@ -37,16 +37,12 @@ def train_lopr(
     config: Annotated[Optional[Path], typer.Option(
         "--config", help="JSON config (configs/lopr_tiny.json, configs/lopr_paper.json); default: paper size, "
                          "or the run's own config when resuming.")] = None,
-    device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda, cuda:N.")] = "auto",
-    steps: Annotated[Optional[int], typer.Option(
-        "--steps", help="Total steps to reach (steps of earlier sessions count); default: the config's.")] = None,
-    resume: Annotated[bool, typer.Option(
-        "--resume/--no-resume", help="Continue from the run directory's latest checkpoint (default), or wipe "
-                                     "it and start over.")] = True,
-    split: Annotated[Optional[str], typer.Option(
-        "--split", help="Split name of manifests/ (train, val...) or a file of scene names.")] = None,
-    scene: Annotated[Optional[list[str]], typer.Option("--scene", help="Only these scenes (repeatable).")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress line.")] = False,
+    device: DeviceOption = "auto",
+    steps: StepsOption = None,
+    resume: ResumeOption = True,
+    split: SplitOption = None,
+    scene: SceneOption = None,
+    quiet: QuietOption = False,
 ):
     """Train LOPR, the stochastic latent transformer, on VAE-GAN latents (resumable; see docs/lopr.md)."""
     from .registry import UnknownModelError
@@ -54,13 +50,13 @@ def train_lopr(
     from .train_lopr import train_lopr as _train
 
     if not data.exists():
-        _fail(f"store {data} does not exist")
+        fail(f"store {data} does not exist")
     if latents is not None and not latents.exists():
-        _fail(f"latent store {latents} does not exist")
+        fail(f"latent store {latents} does not exist")
     if config is not None and not config.is_file():
-        _fail(f"config file {config} does not exist")
+        fail(f"config file {config} does not exist")
     if vaegan is not None and not vaegan.exists():
-        _fail(f"VAE-GAN checkpoint {vaegan} does not exist")
+        fail(f"VAE-GAN checkpoint {vaegan} does not exist")
     try:
         summary = _train(data, latents, vaegan, out, config, device=device, steps=steps, resume=resume,
                          split=split, scenes=scene or None, progress=not quiet,
@@ -68,7 +64,7 @@ def train_lopr(
     except (ConfigMismatch, FileNotFoundError, KeyError, UnknownModelError, RuntimeError, ValueError) as e:
         if isinstance(e, RuntimeError) and "CUDA" not in str(e):
             raise
-        _fail(str(e).strip("'\""))
+        fail(str(e).strip("'\""))
     last = summary["last"]
     losses = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "lr")
     typer.echo(f"step {summary['step']}: {losses}")
@@ -91,7 +87,7 @@ def predict(
     show: Annotated[int, typer.Option("--show", min=1, help="Samples drawn in the animation: the best ones "
                                                             "by mean IS.")] = 3,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the samples.")] = 0,
-    device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda, cuda:N.")] = "auto",
+    device: DeviceOption = "auto",
 ):
     """Forecast one window of a scene and render it (IS per frame in the titles) with ogmkit.viz."""
     import numpy as np
@@ -108,7 +104,7 @@ def predict(
     try:
         dev = resolve_device(device)
     except RuntimeError as e:
-        _fail(str(e))
+        fail(str(e))
     from .models import lopr as _lopr, vaegan as _vaegan  # noqa: F401  (register the LOPR models)
     p = Path(checkpoint)
     try:
@@ -120,23 +116,23 @@ def predict(
             model = R.create_model(checkpoint, device=dev).eval()
             label = checkpoint
     except (FileNotFoundError, R.UnknownModelError, ValueError) as e:
-        _fail(str(e).strip("'\""))
+        fail(str(e).strip("'\""))
     if not hasattr(model, "predict"):
-        _fail(f"{checkpoint} holds a {type(model).__name__}, which does not forecast")
+        fail(f"{checkpoint} holds a {type(model).__name__}, which does not forecast")
     if not data.exists():
-        _fail(f"store {data} does not exist")
+        fail(f"store {data} does not exist")
     try:
         root = open_store(data)
         reader = SceneReader(root, scene)
         stride = stride_for(reader.attrs.get("rate_hz", 0.0), rate, where=f"scene {scene}")
     except (KeyError, ValueError) as e:
-        _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+        fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
     t_o = observed or int(getattr(getattr(model, "config", None), "observed", 5))
     n = reader.n_frames
     last = start + (t_o + horizon - 1) * stride
     if last > n - 1:
         fit = (n - 1 - start) // stride + 1 - t_o
-        _fail(f"scene {scene} has {n} frames: {t_o} observed + {horizon} future frames at stride {stride} from "
+        fail(f"scene {scene} has {n} frames: {t_o} observed + {horizon} future frames at stride {stride} from "
               f"frame {start} need frame {last}" + (f"; at most --horizon {fit} fits" if fit >= 1 else
                                                      "; choose an earlier --start"))
     ogm = reader.ogm(slice(start, last + 1, stride))
@@ -147,7 +143,7 @@ def predict(
         cond["location"] = torch.from_numpy(location_one_hot(reader.attrs.get("location")))[None].to(dev)
     unsupported = keys - {"location"}
     if unsupported:
-        _fail(f"the model needs conditioning {sorted(unsupported)}, which `lopr predict` does not provide")
+        fail(f"the model needs conditioning {sorted(unsupported)}, which `lopr predict` does not provide")
     k = samples if getattr(model, "is_stochastic", False) else 1
     g = torch.Generator(device=dev).manual_seed(seed)
     with torch.inference_mode():

@@ -14,36 +14,32 @@ from typing import Annotated, Optional
 
 import typer
 
+from .cli_options import (DeviceOption, QuietOption, ResumeOption, RunDirOption, SceneOption,
+                          SplitOption, StepsOption, fail)
+
 __all__ = ["train_app", "vaegan", "encode"]
 
 train_app = typer.Typer(help="Train models of the zoo (run directories are resumable).", no_args_is_help=True)
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 @train_app.command("vaegan")
 def vaegan(
     data: Annotated[list[Path], typer.Option("--data", help="L-OGM store(s) to train on (repeat for several).")],
-    out: Annotated[Path, typer.Option("--out", help="Run directory (checkpoints, log.csv, images).")],
+    out: RunDirOption,
     config: Annotated[Optional[Path], typer.Option(
         "--config", help="JSON config (configs/vaegan_tiny.json, configs/vaegan_paper.json); default: "
                          "paper size, or the run's own config when resuming.")] = None,
-    device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda, cuda:N.")] = "auto",
-    steps: Annotated[Optional[int], typer.Option(
-        "--steps", help="Total steps to reach (steps of earlier sessions count); default: the config's.")] = None,
-    resume: Annotated[bool, typer.Option(
-        "--resume/--no-resume", help="Continue from the run directory's latest checkpoint (default), or "
-                                     "wipe it and start over.")] = True,
-    split: Annotated[Optional[str], typer.Option(
-        "--split", help="Split name of manifests/ (train, val...) or a file of scene names.")] = None,
-    scene: Annotated[Optional[list[str]], typer.Option("--scene", help="Only these scenes (repeatable).")] = None,
+    device: DeviceOption = "auto",
+    steps: StepsOption = None,
+    resume: ResumeOption = True,
+    split: SplitOption = None,
+    scene: SceneOption = None,
     lpips_weights: Annotated[Optional[Path], typer.Option(
         "--lpips-weights", help="Local LPIPS (VGG16 + linear heads) state dict; without it the perceptual "
                                 "term is discriminator feature matching.")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress line.")] = False,
+    quiet: QuietOption = False,
 ):
     """Train the VAE-GAN that defines LOPR's latent space (resumable; see docs/vaegan.md)."""
     from .registry import UnknownModelError
@@ -51,9 +47,9 @@ def vaegan(
 
     for p in data:
         if not p.exists():
-            _fail(f"store {p} does not exist")
+            fail(f"store {p} does not exist")
     if config is not None and not config.is_file():
-        _fail(f"config file {config} does not exist")
+        fail(f"config file {config} does not exist")
     try:
         summary = train_vaegan([str(p) for p in data], out, config, device=device, steps=steps, resume=resume,
                                split=split, scenes=scene or None,
@@ -63,7 +59,7 @@ def vaegan(
             FloatingPointError) as e:
         if type(e) is RuntimeError and "CUDA" not in str(e):
             raise
-        _fail(str(e).strip("'\""))
+        fail(str(e).strip("'\""))
     last = summary["last"]
     losses = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "lr")
     typer.echo(f"step {summary['step']}: {losses}")
@@ -76,16 +72,16 @@ def encode(
     data: Annotated[Path, typer.Option("--data", help="Source L-OGM store.")],
     out: Annotated[Path, typer.Option("--out", help="Latent store to write (LATENTS.zarr).")],
     batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Frames per encoder call.")] = 64,
-    device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda, cuda:N.")] = "auto",
+    device: DeviceOption = "auto",
     dtype: Annotated[str, typer.Option("--dtype", help="float16 or float32.")] = "float16",
-    scene: Annotated[Optional[list[str]], typer.Option("--scene", help="Only these scenes (repeatable).")] = None,
+    scene: SceneOption = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing latent store.")] = False,
 ):
     """Encode every frame of a store to VAE-GAN latents (mu, logvar), aligned frame by frame."""
     from .encode import encode_store
 
     if not data.exists():
-        _fail(f"store {data} does not exist")
+        fail(f"store {data} does not exist")
     try:
         res = encode_store(checkpoint, data, out, batch_size=batch_size, device=device, dtype=dtype,
                            scenes=scene or None, overwrite=overwrite,
@@ -93,7 +89,7 @@ def encode(
     except (FileNotFoundError, KeyError, ValueError, RuntimeError) as e:
         if isinstance(e, RuntimeError) and "CUDA" not in str(e):
             raise
-        _fail(str(e).strip("'\""))
+        fail(str(e).strip("'\""))
     skipped = f", {len(res['skipped'])} already done" if res["skipped"] else ""
     typer.echo(f"{res['out']}: {len(res['scenes'])} scenes, {res['frames']} frames{skipped} "
                f"({res['seconds']:.1f} s)")
