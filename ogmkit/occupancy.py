@@ -155,7 +155,6 @@ def inverse_sensor_model(
     mark_ego: bool = False,
     ego_box: EgoBox = NUSCENES_EGO_BOX,
     counts: bool = False,
-    _labels: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Measurement:
     """2D inverse sensor model: exact ray traversal from the sensor to every return.
 
@@ -186,8 +185,6 @@ def inverse_sensor_model(
         unknown) and the hit counts are exactly those of ``counts=True``, the
         passes are 0 / 1 (see :class:`Measurement`).
     """
-    if _labels is not None and (counts or free_missing):
-        raise ValueError("_labels works with the state-only traversal without free_missing")
     p = np.asarray(points)
     if p.ndim != 2 or p.shape[1] < 2:
         raise ValueError(f"points must be (N, >=2), got shape {p.shape}")
@@ -195,7 +192,7 @@ def inverse_sensor_model(
         p = p.astype(np.float64)
     n = p.shape[0]
     ox, oy = _check_origin(grid, origin_xy)
-    g = np.asarray(ground, dtype=bool)  # with _labels: the output the kernel fills
+    g = np.asarray(ground, dtype=bool)
     if g.shape != (n,):
         raise ValueError(f"ground must have shape ({n},), got {g.shape}")
     if keep is None:
@@ -218,8 +215,24 @@ def inverse_sensor_model(
             p = np.concatenate([p[:, :2].astype(np.float64), virt])
             k = np.concatenate([k, np.ones(az.size, dtype=bool)])
             g = np.concatenate([g, np.ones(az.size, dtype=bool)])
+    return _run_ism(p, k, g, grid, ox, oy, counts=counts, labels=None, n_real=n_real, mark_ego=mark_ego,
+                    ego_box=ego_box)
+
+
+def _run_ism(p: np.ndarray, k: np.ndarray, g: np.ndarray, grid: GridSpec, ox: float, oy: float, *, counts: bool,
+             labels: tuple[np.ndarray, np.ndarray] | None, n_real: int, mark_ego: bool,
+             ego_box: EgoBox) -> Measurement:
+    """The kernels behind :func:`inverse_sensor_model` and :func:`measure_sweep` on checked inputs:
+    ``p`` ``(M, >=2)`` float points (rows from ``n_real`` on: virtual free rays), ``k`` / ``g`` ``(M,)``
+    bool trace / ground masks. ``labels`` (state-only traversal only): the radial ground binning's
+    ``(cell, ceiling)`` per point, in which case the kernel labels the ground itself during its first
+    pass and writes the mask into ``g``."""
+    H, W = grid.shape
+    res = grid.resolution_m
     hits = np.zeros((H, W), dtype=np.int32)
     if counts:
+        if labels is not None:
+            raise ValueError("ground labelling inside the ISM needs the state-only traversal (counts=False)")
         pass_rows = np.zeros((H, W + 2), dtype=np.int32)  # spare columns: see kernels.raycast.ism_kernel
         pass_cols = np.zeros((W, H + 2), dtype=np.int32)
         n_traced = ism_kernel(p, k, g, grid.x_max, grid.y_max, res, ox, oy, hits, pass_rows, pass_cols)
@@ -228,10 +241,10 @@ def inverse_sensor_model(
     else:
         tables = _state_tables(H, W, (grid.x_max - ox) / res, (grid.y_max - oy) / res, N_STATE_BINS)
         passed = np.zeros((H + 2, W + 2), dtype=np.uint8)  # spare rows / columns: see ism_state_kernel
-        label = _labels is not None
-        cell, ceiling = _labels if label else (_NO_CELLS, _NO_CEILING)
+        cell, ceiling = labels if labels is not None else (_NO_CELLS, _NO_CEILING)
         n_traced, steps = ism_state_kernel(
-            p, k, g, label, cell, ceiling, grid.x_max, grid.y_max, res, ox, oy, hits, passed, N_STATE_BINS, *tables,
+            p, k, g, labels is not None, cell, ceiling, grid.x_max, grid.y_max, res, ox, oy, hits, passed,
+            N_STATE_BINS, *tables,
         )
         passes = passed[:H, :W]
     n_virtual = int(k[n_real:].sum()) if p.shape[0] > n_real else 0
@@ -302,10 +315,13 @@ def measure_sweep(
         # results as the separate calls below; tests/test_ism.py)
         pf, out = _prefilter_radial(points, ego_box, z_range, max_range_m, origin_xy, dict(ground_params or {}),
                                     label=False)
-        ground = out[0]
-        m = inverse_sensor_model(points, ground, origin_xy, grid, keep=pf.keep, mark_ego=mark_ego,
-                                 ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX,
-                                 _labels=(out[3], out[4]))
+        ground = out[0]   # filled by the ISM kernel from the labels
+        p = np.asarray(points)
+        if p.dtype not in (np.float32, np.float64):
+            p = p.astype(np.float64)
+        ox, oy = _check_origin(grid, origin_xy)
+        m = _run_ism(p, pf.keep, ground, grid, ox, oy, counts=False, labels=(out[3], out[4]), n_real=p.shape[0],
+                     mark_ego=mark_ego, ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX)
         return SweepMeasurement(m, ground, pf)
     if ground_method == "radial":  # pre-filter and binning in one pass over the points
         pf, ground = prefilter_radial(points, ego_box=ego_box, z_range=z_range, max_range_m=max_range_m,
