@@ -363,6 +363,11 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
         m_cfg = LOPRConfig(**m_f, vaegan=vaegan_model.config)
         name = "lopr" if m_cfg.stochastic else "lopr_deterministic"
         note(f"VAE-GAN {vaegan_ckpt} (latent {m_cfg.latent_shape}) embedded in the {name} model")
+        if m_cfg.d_model < m_cfg.token_dim:
+            note(f"warning: tokens of {m_cfg.token_dim} numbers are projected to d_model {m_cfg.d_model}: the "
+                 f"residual head can change each token only within a {m_cfg.d_model}-dimensional subspace, "
+                 "which cannot express a content-dependent shift of the map (use d_model >= token size, "
+                 "fewer latent channels or a finer patch_grid; docs/lopr.md)")
     if steps is not None:
         t_cfg = dataclasses.replace(t_cfg, steps=int(steps))
     total = t_cfg.steps

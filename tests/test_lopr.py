@@ -371,6 +371,8 @@ def test_deterministic_variant_trains(synth_store, latents, vaegan_ckpt, tmp_pat
     model = R.load_checkpoint(s["checkpoint"])
     assert R.read_checkpoint_config(s["checkpoint"])["model"] == "lopr_deterministic" and not model.is_stochastic
     assert "kl" not in s["last"] and s["parameters"]["prior"] == 0
+    # the tiny config squeezes tokens of 64 numbers into d_model 48: the run says so
+    assert "tokens of 64 numbers are projected to d_model 48" in (tmp_path / "det" / "events.log").read_text()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -426,22 +428,22 @@ def test_train_cli(synth_store, latents, vaegan_ckpt, tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------
-# Slow: the recipe of docs/lopr.md beats the fixed-frame baseline on the synthetic store
-# ------------------------------------------------------------------------------------------------
-
-
-
-# ------------------------------------------------------------------------------------------------
 # Slow: the recipe of docs/lopr.md (synthetic store -> VAE-GAN -> latents -> LOPR -> lopr eval)
 # ------------------------------------------------------------------------------------------------
 
-#: The synthetic store of the recipe: 60 scenes x 10 s at 20 Hz (scene index % 5 == 4 is val: 12 val
-#: scenes, 48 train scenes). The first recipe (10 scenes x 12 s, 8 train scenes) gave dynamics that
-#: did not generalise to the held-out scenes (docs/lopr.md, "The synthetic recipe").
-RECIPE_STORE = {"n_scenes": 60, "seconds": 10.0, "seed": 7}
+#: The synthetic store of the recipe: 120 scenes x 10 s at 20 Hz (scene index % 5 == 4 is val: 24 val
+#: scenes, 96 train scenes). Fewer scenes gave dynamics that did not generalise to the held-out scenes
+#: (docs/lopr.md, "The synthetic recipe": 8 and 48 train scenes measured).
+RECIPE_STORE = {"n_scenes": 120, "seconds": 10.0, "seed": 7}
+#: The VAE-GAN trains on the train scenes among the first RECIPE_VAEGAN_SCENES (48 of synth-0000 ..
+#: synth-0059; scenes are generated from per-index seeds, so these equal the 60-scene store's): its
+#: 1000 steps see 8000 frames, more scenes do not change it.
+RECIPE_VAEGAN_SCENES = 60
 #: The VAE-GAN of the recipe: a 16 x 16 x 16 latent (three halvings). The paper's 64 x 4 x 4 latent
 #: does not reconstruct the synthetic maps' thin structures within a CPU budget (a 16 x 8 x 8 one
-#: reached IS_recon 13.8 after 1500 steps, 18 min, against 3.9 for the fixed frame at k = 1).
+#: reached IS_recon 13.8 after 1500 steps, 18 min, against 3.9 for the fixed frame at k = 1). Fewer
+#: channels at 16 x 16 reconstruct worse after the same 1000 steps: IS_recon 3.14 (16 channels), 3.40
+#: (8), 4.47 (4), against 3.81 for the fixed frame at k = 1 (docs/lopr.md).
 RECIPE_VAEGAN = {
     "model": {"latent_channels": 16, "latent_size": 16, "base_channels": 16, "channel_mult": [1, 2, 4],
               "norm_groups": 8, "disc_channels": 16, "disc_max_channels": 64, "disc_layers": 2, "disc_scales": 2},
@@ -454,7 +456,7 @@ RECIPE_LOPR = {
     "model": {"patch_grid": 2, "d_model": 132, "n_heads": 6, "n_layers": 3, "n_layers_prior": 3,
               "n_layers_posterior": 3, "d_ff": 528, "s_dim": 32, "dropout": 0.1, "residual": True},
     "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 1, "anneal_steps": 1000},
-    "train": {"steps": 2000, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
+    "train": {"steps": 4000, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
               "augment": "reverse", "checkpoint_every": 500, "image_every": 1000, "log_every": 50,
               "keep_checkpoints": 2},
 }
@@ -488,7 +490,8 @@ def run_recipe(work: Path, say=print) -> dict:
     for name, cfg in (("vaegan.json", RECIPE_VAEGAN), ("lopr.json", RECIPE_LOPR)):
         (work / name).write_text(json.dumps(cfg, indent=2))
     t0 = time.perf_counter()
-    vae = train_vaegan(store, work / "vaegan", work / "vaegan.json", device="cpu", split="train", progress=False)
+    vae = train_vaegan(store, work / "vaegan", work / "vaegan.json", device="cpu", split="train", progress=False,
+                       scenes=[f"synth-{i:04d}" for i in range(RECIPE_VAEGAN_SCENES)])
     times["vaegan_s"] = time.perf_counter() - t0
     rec = reconstruction_is(vae["checkpoint"], store, scenes=["synth-0004"], max_frames=40)
     say(f"VAE-GAN: {times['vaegan_s']:.0f} s, IS_recon {rec['is_recon']:.2f} (fixed frame at k=1: "
