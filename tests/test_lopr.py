@@ -537,8 +537,9 @@ def test_recipe_l1_reconstruction_term():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured (docs/lopr.md): best-of-10 IS 5->15 35.50 for LOPR "
-                                        "against 34.64 for the fixed frame on 30 val windows: not yet below it")
+@pytest.mark.xfail(strict=False, reason="measured (docs/lopr.md, session 3): best-of-10 IS 5->15 31.62 for "
+                                        "LOPR against 30.47 for the fixed frame on 30 val windows of the "
+                                        "120-scene store: not yet below it (latent-L2 shrinkage, diagnosed there)")
 def test_recipe_beats_fixed_frame(tmp_path):
     import os
 
