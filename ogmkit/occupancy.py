@@ -141,6 +141,14 @@ def missing_ray_azimuths(
     return (empty + 0.5) * (2.0 * np.pi / n_bins)
 
 
+def _float_points(points) -> np.ndarray:
+    """``points`` as a float32 / float64 ``(N, >=2)`` array (others converted to float64)."""
+    p = np.asarray(points)
+    if p.ndim != 2 or p.shape[1] < 2:
+        raise ValueError(f"points must be (N, >=2), got shape {p.shape}")
+    return p if p.dtype in (np.float32, np.float64) else p.astype(np.float64)
+
+
 def inverse_sensor_model(
     points: np.ndarray,
     ground: np.ndarray,
@@ -185,11 +193,7 @@ def inverse_sensor_model(
         unknown) and the hit counts are exactly those of ``counts=True``, the
         passes are 0 / 1 (see :class:`Measurement`).
     """
-    p = np.asarray(points)
-    if p.ndim != 2 or p.shape[1] < 2:
-        raise ValueError(f"points must be (N, >=2), got shape {p.shape}")
-    if p.dtype not in (np.float32, np.float64):
-        p = p.astype(np.float64)
+    p = _float_points(points)
     n = p.shape[0]
     ox, oy = _check_origin(grid, origin_xy)
     g = np.asarray(ground, dtype=bool)
@@ -316,9 +320,7 @@ def measure_sweep(
         pf, out = _prefilter_radial(points, ego_box, z_range, max_range_m, origin_xy, dict(ground_params or {}),
                                     label=False)
         ground = out[0]   # filled by the ISM kernel from the labels
-        p = np.asarray(points)
-        if p.dtype not in (np.float32, np.float64):
-            p = p.astype(np.float64)
+        p = _float_points(points)
         ox, oy = _check_origin(grid, origin_xy)
         m = _run_ism(p, pf.keep, ground, grid, ox, oy, counts=False, labels=(out[3], out[4]), n_real=p.shape[0],
                      mark_ego=mark_ego, ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX)
