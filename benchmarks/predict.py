@@ -28,6 +28,13 @@ normalised latents, no VAE-GAN), since that is the only part the cache changes: 
 is ``stochastic_latent_hz / stochastic_latent_nocache_hz``; ``cache_speedup_end_to_end`` is the
 ratio of the whole forecasts. ``codec_seconds`` is the VAE-GAN's share (encode 5 + decode 15).
 
+Roofline of that share: ``codec_gflop`` is its floating-point work (multiply-add = 2 FLOPs, counted by
+``torch.utils.flop_counter.FlopCounterMode``), ``codec_gflops`` the rate it ran at, and
+``matmul_gflops`` the rate of a large fp32 matrix product on the same device and threads (what the
+device can sustain). ``codec_bound_hz = matmul_gflops / codec_gflop`` is an upper bound on the whole
+forecast's rate with this VAE-GAN on this device: even a codec at matrix-product speed and a free
+roll-out cannot go faster.
+
 Memory (MiB): on CUDA ``torch.cuda.max_memory_allocated`` during one stochastic K = 1 forecast
 after ``reset_peak_memory_stats`` (weights, input, activations, output); on the CPU the
 parameters + buffers + input plus the peak growth of the resident set size during one forecast
@@ -161,6 +168,31 @@ def conditioning_inputs(name: str, device) -> dict:
     return {k: v.to(device) for k, v in cond.items()}
 
 
+def matmul_gflops(device, n: int = 2048, runs: int = 5) -> float:
+    """Sustained fp32 rate (GFLOP/s) of an ``n x n`` by ``n x n`` product on ``device``."""
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    with torch.inference_mode():
+        a @ b
+        _sync(device)
+        best = float("inf")
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            a @ b
+            _sync(device)
+            best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 / best / 1e9
+
+
+def count_gflop(fn) -> float:
+    """Floating-point work of one call of ``fn`` (GFLOP; multiply-add = 2)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
 def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
     stoch = build(True, vae_cfg, vae_model, device, args.conditioning)
     det = build(False, vae_cfg, vae_model, device, args.conditioning)
@@ -216,6 +248,10 @@ def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
         say(f"  {device.type}: {name:38s} {t['hz']:9.2f} Hz  ({t['seconds'] * 1000:8.1f} ms, {t['runs']} runs)")
     stoch.kv_cache = True
     res["codec_seconds"] = time_call(codec, device, args.runs, args.max_seconds)["seconds"]
+    res["codec_gflop"] = count_gflop(codec)
+    res["codec_gflops"] = res["codec_gflop"] / res["codec_seconds"]
+    res["matmul_gflops"] = matmul_gflops(device)
+    res["codec_bound_hz"] = res["matmul_gflops"] / res["codec_gflop"]
     res["cache_speedup"] = res["stochastic_latent_hz"] / res["stochastic_latent_nocache_hz"]
     res["cache_speedup_10_samples"] = res["stochastic_10_samples_latent_hz"] / res["stochastic_10_samples_latent_nocache_hz"]
     res["cache_speedup_end_to_end"] = res["stochastic_hz"] / res["stochastic_nocache_hz"]
@@ -225,6 +261,9 @@ def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
         f"{res['cache_speedup']:.2f}x (latent roll-out, K=1), {res['cache_speedup_10_samples']:.2f}x (K=10), "
         f"{res['cache_speedup_end_to_end']:.2f}x end to end; peak memory {res['peak_memory_mb']:.1f} MiB (K=1), "
         f"{res['peak_memory_10_samples_mb']:.1f} MiB (K=10)")
+    say(f"  {device.type}: VAE-GAN share = {res['codec_gflop']:.1f} GFLOP, run at {res['codec_gflops']:.1f} GFLOP/s; "
+        f"a 2048^2 matrix product runs at {res['matmul_gflops']:.1f} GFLOP/s, so no forecast with this VAE-GAN "
+        f"can exceed {res['codec_bound_hz']:.2f} Hz here")
     return res
 
 
@@ -259,7 +298,8 @@ def main(argv=None) -> dict:
     keys = ["deterministic_hz", "stochastic_hz", "stochastic_nocache_hz", "cache_speedup", "stochastic_10_samples_hz",
             "peak_memory_mb", "peak_memory_10_samples_mb", "deterministic_latent_hz", "stochastic_latent_hz",
             "stochastic_latent_nocache_hz", "stochastic_10_samples_latent_hz", "cache_speedup_10_samples",
-            "cache_speedup_end_to_end", "codec_seconds"]
+            "cache_speedup_end_to_end", "codec_seconds", "codec_gflop", "codec_gflops", "matmul_gflops",
+            "codec_bound_hz"]
     cpu = results["cpu"] if "cpu" in results else None
     goals = {}
     if cpu is not None:

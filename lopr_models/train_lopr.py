@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from . import registry as R
-from .objectives.lopr import KLSchedule, LOPRLossConfig, lopr_loss
+from .objectives.lopr import KLSchedule, LOPRLossConfig, decoded_bce, lopr_loss, pick_decoded_frames
 from .train import (ConfigMismatch, CSVLogger, MixedPrecision, Progress, RunDir, capture_rng_state, resolve_device,
                     restore_rng_state, run_loop, save_image_grid, seed_everything)
 
@@ -86,6 +86,9 @@ class LOPRTrainConfig:
     init_conditioning: str | None = None
     #: keep the conditioning encoder fixed (no gradients) during this run.
     freeze_conditioning: bool = False
+    #: fresh runs: a LOPR checkpoint with the same model config whose weights (latent normalisation
+    #: included) initialise this one, e.g. to fine-tune with another objective; None: random init.
+    init_weights: str | None = None
 
     def __post_init__(self):
         from .latents import AUGMENT_MODES
@@ -217,9 +220,19 @@ class LOPRTrainer:
             out = model.forward_train(z, loc, aug, generator=self.noise,
                                       **model.training_conditioning(batch, self.cfg.seed, step))
         terms = lopr_loss(out, beta, self.loss_cfg, model.config.observed)
+        if self.loss_cfg.decoded_weight > 0:
+            if "ogm" not in batch:
+                raise ValueError("loss.decoded_weight needs the windows' OGMs in the batch")
+            frames = pick_decoded_frames(z.shape[0], out["pred"].shape[1], model.config.observed,
+                                         self.loss_cfg.decoded_frames, self.noise, self.device)
+            with self.mp.autocast():
+                dec = decoded_bce(model.denormalize(out["pred"]), batch["ogm"].to(self.device), frames,
+                                  model.vaegan.decode_logits)
+            terms["decoded"] = dec
+            terms["total"] = terms["total"] + self.loss_cfg.decoded_weight * dec
         norm = self.mp.step(terms["total"], self.opt, self.scaler, self.params, self.cfg.grad_clip)
         logs = {"lr": lr, "beta": beta}
-        for k in ("total", "recon", "kl", "kl_raw", "kl_weighted"):
+        for k in ("total", "recon", "kl", "kl_raw", "kl_weighted", "decoded"):
             if k in terms:
                 logs[k] = float(terms[k].detach())
         if norm is not None:
@@ -236,7 +249,8 @@ class LOPRTrainer:
             self.scaler.load_state_dict(state["scaler"])
 
 
-CSV_FIELDS = ["step", "epoch", "lr", "beta", "total", "recon", "kl", "kl_raw", "kl_weighted", "grad_norm", "sec"]
+CSV_FIELDS = ["step", "epoch", "lr", "beta", "total", "recon", "kl", "kl_raw", "kl_weighted", "decoded",
+              "grad_norm", "sec"]
 _PROGRESS_KEYS = ("total", "recon", "kl", "beta")
 
 
@@ -376,7 +390,7 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
     ds = LatentWindowDataset(lat_path, store, split=split, scenes=scenes, observed=m_cfg.observed,
                              future=m_cfg.future, rate_hz=t_cfg.rate_hz, window_step=t_cfg.window_step,
                              augment=t_cfg.augment, seed=t_cfg.seed, logvar=t_cfg.sample_latents,
-                             **m_cfg.data_flags)
+                             ogm=l_cfg.decoded_weight > 0, **m_cfg.data_flags)
     if ds.latent_shape is not None and tuple(ds.latent_shape) != tuple(m_cfg.latent_shape):
         raise ValueError(f"the latents are {tuple(ds.latent_shape)}, the model's VAE-GAN gives {m_cfg.latent_shape}")
     img = m_cfg.vaegan.image_size
@@ -399,7 +413,10 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
             if t_cfg.init_conditioning:
                 n = model.load_conditioning_weights(t_cfg.init_conditioning)
                 note(f"conditioning encoder initialised from {t_cfg.init_conditioning} ({n} tensors)")
-            if t_cfg.normalize_latents:
+            if t_cfg.init_weights:
+                _init_from(model, m_cfg, t_cfg.init_weights)
+                note(f"weights and latent normalisation initialised from {t_cfg.init_weights}")
+            elif t_cfg.normalize_latents:
                 if lat_path is not None:
                     shift, scale = latent_stats(ds)
                 else:
@@ -470,6 +487,20 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
                 "first": loop.first, "model": name, "parameters": counts}
     finally:
         torch.use_deterministic_algorithms(prev_det)
+
+
+def _init_from(model, m_cfg, source: str) -> None:
+    """Copy every weight and buffer of the LOPR checkpoint ``source`` into ``model`` (same config)."""
+    from .train import _diff
+
+    meta = R.read_checkpoint_config(source)
+    if meta.get("model") not in ("lopr", "lopr_deterministic"):
+        raise ValueError(f"train.init_weights: {source} is a {meta.get('model')!r} checkpoint, not LOPR")
+    diffs = _diff(meta["config"], R.config_to_dict(m_cfg), "model.")
+    if diffs:
+        raise ValueError(f"train.init_weights: {source} has another model configuration: " + "; ".join(diffs))
+    src = R.load_checkpoint(source, device="cpu")
+    model.load_state_dict(src.state_dict(), strict=True)
 
 
 @torch.no_grad()

@@ -20,7 +20,8 @@ from lopr_models.cli_lopr import app as lopr_app
 from lopr_models.encode import encode_store
 from lopr_models.latents import LatentWindowDataset, WindowSampler, latent_stats
 from lopr_models.models.lopr import LOPR, LOPRConfig, sinusoidal_encoding
-from lopr_models.objectives.lopr import KLSchedule, LOPRLossConfig, gaussian_kl, lopr_loss
+from lopr_models.objectives.lopr import (KLSchedule, LOPRLossConfig, decoded_bce, gaussian_kl, lopr_loss,
+                                         pick_decoded_frames)
 from lopr_models.train import CSVLogger
 from lopr_models.train_lopr import check_latents_match, load_lopr_config, train_lopr
 
@@ -373,6 +374,66 @@ def test_deterministic_variant_trains(synth_store, latents, vaegan_ckpt, tmp_pat
     assert "kl" not in s["last"] and s["parameters"]["prior"] == 0
     # the tiny config squeezes tokens of 64 numbers into d_model 48: the run says so
     assert "tokens of 64 numbers are projected to d_model 48" in (tmp_path / "det" / "events.log").read_text()
+
+
+def test_decoded_frames_are_distinct_future_frames():
+    g = torch.Generator().manual_seed(3)
+    f = pick_decoded_frames(64, 19, 5, 3, g)                   # 20 frames: pred[:, 4:] are the future
+    assert f.shape == (64, 3) and int(f.min()) >= 4 and int(f.max()) <= 18
+    assert all(len(set(row.tolist())) == 3 for row in f)
+    assert set(f.flatten().tolist()) == set(range(4, 19))      # every future frame gets drawn
+    assert pick_decoded_frames(2, 19, 5, 99, g).shape == (2, 15)
+    with pytest.raises(ValueError, match="no future frame"):
+        pick_decoded_frames(2, 4, 5, 1, g)
+    with pytest.raises(ValueError, match="decoded"):
+        LOPRLossConfig(decoded_frames=0)
+
+
+def test_decoded_bce_scores_the_chosen_frames_against_their_ogms():
+    g = torch.Generator().manual_seed(0)
+    model = make_model()
+    pred = torch.randn(2, 6, *model.config.latent_shape, generator=g)
+    ogm = torch.rand(2, 7, 128, 128, generator=g)
+    frames = torch.tensor([[4, 5], [5, 4]])
+    got = decoded_bce(pred, ogm, frames, model.vaegan.decode_logits)
+    want = torch.stack([torch.nn.functional.binary_cross_entropy_with_logits(
+        model.vaegan.decode_logits(pred[b, i][None])[0, 0], ogm[b, i + 1])
+        for b in range(2) for i in frames[b].tolist()]).mean()
+    torch.testing.assert_close(got, want)
+    # it is minimised by the frames it names: a target equal to the decoded map scores lower
+    with torch.no_grad():
+        sharp = ogm.clone()
+        for b in range(2):
+            for i in frames[b].tolist():
+                sharp[b, i + 1] = (model.vaegan.decode_logits(pred[b, i][None])[0, 0] > 0).float()
+    assert decoded_bce(pred, sharp, frames, model.vaegan.decode_logits) < got
+
+
+def test_decoded_term_trains_through_the_frozen_decoder(synth_store, latents, vaegan_ckpt, tmp_path):
+    """``loss.decoded_weight`` > 0 adds the decoded-space term (logged), its gradient reaches the
+    predictor and not the VAE-GAN, and ``train.init_weights`` starts the run from a checkpoint."""
+    over = dict(device="cpu", progress=False)
+    base = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "base", TINY, steps=3, **over)
+    cfg = json.loads(TINY.read_text())
+    cfg["loss"].update(decoded_weight=1.0, decoded_frames=2)
+    cfg["train"].update(init_weights=base["checkpoint"], image_every=0)
+    f = tmp_path / "ft.json"
+    f.write_text(json.dumps(cfg))
+    ft0 = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "ft0", f, steps=0, **over)
+    a, b = R.load_checkpoint(base["checkpoint"]).state_dict(), R.load_checkpoint(ft0["checkpoint"]).state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)     # 0 steps: a copy
+    ft = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "ft", f, steps=4, **over)
+    rows = CSVLogger.read(tmp_path / "ft" / "log.csv")
+    dec = [float(r["decoded"]) for r in rows]
+    assert len(dec) == 4 and all(0 < d < 2 for d in dec)
+    assert all(float(r["total"]) > float(r["recon"]) + 0.9 * d for r, d in zip(rows, dec))
+    m = R.load_checkpoint(ft["checkpoint"]).state_dict()
+    assert all(torch.equal(m[k], a[k]) for k in a if k.startswith("vaegan."))    # frozen
+    assert not torch.equal(m["out_head.weight"], a["out_head.weight"])
+    cfg["model"]["d_model"] = 24
+    f.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="init_weights.*d_model"):
+        train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "bad", f, steps=1, **over)
 
 
 # ------------------------------------------------------------------------------------------------

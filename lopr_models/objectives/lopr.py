@@ -8,10 +8,18 @@ negative ELBO, per frame, with a Gaussian likelihood of fixed variance, is::
                                                               |z_t[j] - zhat_t[j]| with recon="l1")
     kl_t    = sum_i KL(q(s_t[i]) || p(s_t[i])) / D            (p: the learned prior p(s_t | z_<t))
     loss    = mean_t recon_t + beta * mean_t kl_t             (t over the ``frames`` selection)
+              [+ decoded_weight * decoded]
 
 i.e. both terms are "per latent number", so ``beta`` is the weight of the KL against a squared
 error of the same scale (``beta = 2 sigma^2`` of a Gaussian likelihood with per-number variance
 sigma^2 in normalised latent units gives the exact ELBO). The deterministic model has no KL.
+
+``decoded`` (off by default: ``decoded_weight = 0``) is a term in the space that the metric scores:
+the binary cross-entropy, per cell, between the frozen VAE-GAN decoder's map of ``decoded_frames``
+randomly chosen predicted future frames per window and the true L-OGMs of those frames
+(:func:`decoded_bce`; gradients flow through the frozen decoder into the predictor). A latent L2 loss
+under uncertainty predicts the conditional mean latent, which decodes to a blurred map; this term
+charges the blur where IS sees it (docs/lopr.md, "Why the learned dynamics lose to copying").
 
 KL annealing (LOPR paper): ``beta = beta_start`` (2e-6) during the first ``warmup_epochs`` (10)
 epochs, then linear to ``beta_end`` (0.2) over ``anneal_steps`` (50 000) optimisation steps, then
@@ -26,7 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["LOPRLossConfig", "KLSchedule", "gaussian_kl", "lopr_loss", "FRAME_CHOICES", "RECON_CHOICES"]
+__all__ = ["LOPRLossConfig", "KLSchedule", "gaussian_kl", "lopr_loss", "decoded_bce", "pick_decoded_frames", "FRAME_CHOICES", "RECON_CHOICES"]
 
 FRAME_CHOICES = ("all", "future")
 RECON_CHOICES = ("l2", "l1")
@@ -49,6 +57,10 @@ class LOPRLossConfig:
     #: error, Laplace likelihood: a per-number median, which keeps uncertain latent numbers at their
     #: last value instead of shrinking every number towards the mean).
     recon: str = "l2"
+    #: weight of the decoded-space term (0: off, the paper's objective); see the module docstring.
+    decoded_weight: float = 0.0
+    #: predicted future frames per window decoded for that term at each step (drawn at random).
+    decoded_frames: int = 2
 
     def __post_init__(self):
         if self.frames not in FRAME_CHOICES:
@@ -59,6 +71,8 @@ class LOPRLossConfig:
             raise ValueError("beta_start, beta_end, warmup_epochs and anneal_steps must be >= 0")
         if self.free_bits < 0:
             raise ValueError("free_bits must be >= 0")
+        if self.decoded_weight < 0 or self.decoded_frames < 1:
+            raise ValueError("decoded_weight must be >= 0 and decoded_frames >= 1")
 
 
 class KLSchedule:
@@ -115,3 +129,27 @@ def lopr_loss(out: dict, beta: float, cfg: LOPRLossConfig = LOPRLossConfig(), ob
         terms.update(kl=kl, kl_raw=kl_raw, kl_weighted=beta * kl)
     terms["total"] = total
     return terms
+
+
+def pick_decoded_frames(batch: int, n_pred: int, observed: int, count: int,
+                        generator: torch.Generator | None = None, device=None) -> Tensor:
+    """``(batch, count)`` indices into ``pred`` (``pred[:, i]`` is frame ``i + 1``) of distinct
+    future frames per window, drawn uniformly (all future frames when ``count`` exceeds them)."""
+    first = max(observed - 1, 0)
+    n_future = n_pred - first
+    if n_future < 1:
+        raise ValueError(f"no future frame to decode: {n_pred + 1} frames, {observed} observed")
+    count = min(count, n_future)
+    keys = torch.rand((batch, n_future), generator=generator, device=device)
+    return keys.argsort(dim=1)[:, :count] + first
+
+
+def decoded_bce(pred: Tensor, ogm: Tensor, frames: Tensor, decode_logits) -> Tensor:
+    """Mean binary cross-entropy per cell between ``decode_logits`` of the predicted latents
+    ``pred[b, frames[b, j]]`` (VAE-GAN latents, ``(B, T - 1, C, S, S)``, not normalised) and the true
+    OGMs ``ogm[b, frames[b, j] + 1]`` (``(B, T, H, W)`` probabilities in [0, 1])."""
+    b = torch.arange(pred.shape[0], device=pred.device)[:, None].expand_as(frames)
+    z = pred[b, frames].flatten(0, 1)                               # (B * count, C, S, S)
+    target = ogm[b, frames + 1].flatten(0, 1).float()               # (B * count, H, W)
+    logits = decode_logits(z)[:, 0].float()
+    return torch.nn.functional.binary_cross_entropy_with_logits(logits, target.clamp(0, 1))
