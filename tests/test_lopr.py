@@ -409,11 +409,11 @@ def test_decoded_bce_scores_the_chosen_frames_against_their_ogms():
     assert decoded_bce(pred, sharp, frames, model.vaegan.decode_logits) < got
 
 
-def test_decoded_term_trains_through_the_frozen_decoder(synth_store, latents, vaegan_ckpt, tmp_path):
+def test_decoded_term_trains_through_the_frozen_decoder(tiny_run, synth_store, latents, vaegan_ckpt, tmp_path):
     """``loss.decoded_weight`` > 0 adds the decoded-space term (logged), its gradient reaches the
     predictor and not the VAE-GAN, and ``train.init_weights`` starts the run from a checkpoint."""
     over = dict(device="cpu", progress=False)
-    base = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "base", TINY, steps=3, **over)
+    base = tiny_run
     cfg = json.loads(TINY.read_text())
     cfg["loss"].update(decoded_weight=1.0, decoded_frames=2)
     cfg["train"].update(init_weights=base["checkpoint"], image_every=0)
@@ -422,10 +422,10 @@ def test_decoded_term_trains_through_the_frozen_decoder(synth_store, latents, va
     ft0 = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "ft0", f, steps=0, **over)
     a, b = R.load_checkpoint(base["checkpoint"]).state_dict(), R.load_checkpoint(ft0["checkpoint"]).state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)     # 0 steps: a copy
-    ft = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "ft", f, steps=4, **over)
+    ft = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "ft", f, steps=3, **over)
     rows = CSVLogger.read(tmp_path / "ft" / "log.csv")
     dec = [float(r["decoded"]) for r in rows]
-    assert len(dec) == 4 and all(0 < d < 2 for d in dec)
+    assert len(dec) == 3 and all(0 < d < 2 for d in dec)
     assert all(float(r["total"]) > float(r["recon"]) + 0.9 * d for r, d in zip(rows, dec))
     m = R.load_checkpoint(ft["checkpoint"]).state_dict()
     assert all(torch.equal(m[k], a[k]) for k in a if k.startswith("vaegan."))    # frozen
@@ -498,19 +498,21 @@ def test_train_cli(synth_store, latents, vaegan_ckpt, tmp_path):
 RECIPE_STORE = {"n_scenes": 120, "seconds": 10.0, "seed": 7}
 #: The VAE-GAN trains on the train scenes among the first RECIPE_VAEGAN_SCENES (48 of synth-0000 ..
 #: synth-0059; scenes are generated from per-index seeds, so these equal the 60-scene store's): its
-#: 1000 steps see 8000 frames, more scenes do not change it.
+#: 2000 steps see 16000 frames, fewer than the 9600 frames of those scenes seen twice.
 RECIPE_VAEGAN_SCENES = 60
 #: The VAE-GAN of the recipe: a 16 x 16 x 16 latent (three halvings). The paper's 64 x 4 x 4 latent
 #: does not reconstruct the synthetic maps' thin structures within a CPU budget (a 16 x 8 x 8 one
 #: reached IS_recon 13.8 after 1500 steps, 18 min, against 3.9 for the fixed frame at k = 1). Fewer
 #: channels at 16 x 16 reconstruct worse after the same 1000 steps: IS_recon 3.14 (16 channels), 3.40
-#: (8), 4.47 (4), against 3.81 for the fixed frame at k = 1 (docs/lopr.md).
+#: (8), 4.47 (4), against 3.81 for the fixed frame at k = 1 (docs/lopr.md). Its reconstruction is the
+#: floor of every LOPR forecast: 2000 steps instead of 1000 took IS_recon from 3.14 to 1.65 and the
+#: stochastic LOPR below the fixed frame (docs/lopr.md, "Measured in session 4").
 RECIPE_VAEGAN = {
     "model": {"latent_channels": 16, "latent_size": 16, "base_channels": 16, "channel_mult": [1, 2, 4],
               "norm_groups": 8, "disc_channels": 16, "disc_max_channels": 64, "disc_layers": 2, "disc_scales": 2},
     "variant": "recon_kl_adv",
     "loss": {"beta": 0.001, "adv_weight": 0.01, "r1_every": 8, "perceptual": "feature_matching"},
-    "train": {"steps": 1000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 250,
+    "train": {"steps": 2000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 250,
               "image_every": 500, "log_every": 50, "keep_checkpoints": 2},
 }
 RECIPE_LOPR = {
