@@ -53,7 +53,8 @@ import torch
 from . import metrics as M
 from .data import NoWindowsError, OGMSequenceDataset
 
-__all__ = ["HorizonMetrics", "ModelResult", "load_model", "measure_speed", "evaluate", "write_results",
+__all__ = ["HorizonMetrics", "ModelResult", "load_model", "measure_speed", "evaluate", "paired_difference",
+           "write_results",
            "format_table", "CONDITIONING_KEYS", "measure_memory"]
 
 CONDITIONING_KEYS = ("camera", "map", "trajectory", "pose", "location")
@@ -76,6 +77,10 @@ class HorizonMetrics:
     n_f1: int = 0
     is_curve_mean: list = field(default_factory=list)   #: per future frame, over sequences
     is_curve_sem: list = field(default_factory=list)
+    #: best-of-K IS of each window (mean over its future frames), in window order: the same windows
+    #: for every model of one ``evaluate`` call, so two models can be compared window by window
+    #: (:func:`paired_difference`).
+    is_per_sequence: list = field(default_factory=list)
     note: str = ""                                       #: why the horizon has no result
 
     @property
@@ -255,6 +260,18 @@ def _summary(values: list) -> tuple[float, float]:
     return M.summarize(v)
 
 
+def paired_difference(a: HorizonMetrics, b: HorizonMetrics) -> dict:
+    """IS of ``a`` minus IS of ``b`` window by window (both from one :func:`evaluate` call, so the
+    same windows in the same order): ``mean``, ``sem`` (standard error of the mean difference),
+    ``wins`` (windows where ``a`` is lower, i.e. better) and ``n``. Negative ``mean``: ``a`` is better."""
+    x, y = np.asarray(a.is_per_sequence, np.float64), np.asarray(b.is_per_sequence, np.float64)
+    if x.shape != y.shape or x.size == 0:
+        raise ValueError(f"need per-window IS of the same windows, got {x.size} and {y.size} values")
+    d = x - y
+    mean, sem = M.summarize(d)
+    return {"mean": float(mean), "sem": float(sem), "wins": int((d < 0).sum()), "n": int(d.size)}
+
+
 def _safe(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", s)
 
@@ -363,6 +380,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
             a = accs[mi]
             hm = HorizonMetrics(int(h), observed, n_sequences=len(a.is_seq), samples=r.samples)
             hm.is_mean, hm.is_sem = _summary(a.is_seq)
+            hm.is_per_sequence = [float(v) for v in a.is_seq]
             hm.mse_mean, hm.mse_sem = _summary(a.mse)
             hm.ssim_mean, hm.ssim_sem = _summary(a.ssim)
             hm.f1_mean, hm.f1_sem = _summary(a.f1)

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from lopr_models import metrics as M
 from lopr_models.cli import app
 from lopr_models.data import OGMSequenceDataset
-from lopr_models.evaluate import evaluate, measure_memory, measure_speed, write_results
+from lopr_models.evaluate import evaluate, measure_memory, measure_speed, paired_difference, write_results
 from lopr_models.models import Predictor
 from lopr_models.registry import create_model, save_checkpoint
 
@@ -112,6 +112,24 @@ def test_values_match_direct_computation(synth_store, tmp_path):
     assert hm.is_mean == pytest.approx(mean) and hm.is_sem == pytest.approx(sem)
     assert hm.mse_mean == pytest.approx(np.mean(per_mse))
     assert len(hm.is_curve_mean) == 15
+    assert hm.is_per_sequence == pytest.approx(per_seq)
+
+
+def test_paired_difference_compares_window_by_window(synth_store):
+    """Two models of one call are scored on the same windows: the paired difference is the mean of
+    the per-window differences, with its own standard error, and a model against itself is 0."""
+    noisy = _Noisy(_NoisyConfig())
+    res = evaluate(synth_store, "train", [("ff", create_model("fixed_frame")), ("noisy", noisy)], horizons=(15,),
+                   samples=3, max_sequences=4, speed_runs=1)
+    a, b = res[1].horizons[15], res[0].horizons[15]
+    d = paired_difference(a, b)
+    diff = np.array(a.is_per_sequence) - np.array(b.is_per_sequence)
+    assert d["n"] == 4 and d["mean"] == pytest.approx(a.is_mean - b.is_mean)
+    assert d["sem"] == pytest.approx(diff.std(ddof=1) / 2) and d["wins"] == int((diff < 0).sum())
+    assert paired_difference(b, b) == {"mean": 0.0, "sem": 0.0, "wins": 0, "n": 4}
+    short = res[0].horizons[15].__class__(15, 5, is_per_sequence=[1.0])
+    with pytest.raises(ValueError, match="same windows"):
+        paired_difference(a, short)
 
 
 def test_stochastic_best_of_k(synth_store, tmp_path):

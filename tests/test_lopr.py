@@ -538,7 +538,7 @@ def run_recipe(work: Path, say=print) -> dict:
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
 
     from lopr_models.encode import reconstruction_is
-    from lopr_models.evaluate import evaluate
+    from lopr_models.evaluate import evaluate, paired_difference
     from lopr_models.train import train_vaegan
 
     work.mkdir(parents=True, exist_ok=True)
@@ -581,6 +581,7 @@ def run_recipe(work: Path, say=print) -> dict:
     out = {"is_5_15": {n: r.horizons[15].is_mean for n, r in zip(names, res)},
            "is_5_15_sem": {n: r.horizons[15].is_sem for n, r in zip(names, res)},
            "is_curve": {n: [round(float(v), 2) for v in r.horizons[15].is_curve_mean] for n, r in zip(names, res)},
+           "lopr_minus_fixed_frame": paired_difference(res[0].horizons[15], res[3].horizons[15]),
            "windows": res[0].horizons[15].n_sequences, "is_recon": rec["is_recon"],
            "is_recon_fixed_frame": rec["is_fixed_frame"], "times": times}
     say(json.dumps(out, indent=2))
