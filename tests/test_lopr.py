@@ -601,10 +601,10 @@ def test_recipe_l1_reconstruction_term():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured (docs/lopr.md, session 3): best-of-10 IS 5->15 31.62 for "
-                                        "LOPR against 30.47 for the fixed frame on 30 val windows of the "
-                                        "120-scene store: not yet below it (latent-L2 shrinkage, diagnosed there)")
 def test_recipe_beats_fixed_frame(tmp_path):
+    """Measured (docs/lopr.md, session 4, stage by stage with these constants, about 2.5 h on one core):
+    best-of-10 IS 5->15 on 30 val windows 29.91 for ``lopr`` against 30.47 for the fixed frame (paired
+    difference -0.56 +- 0.77 over the 30 windows: below in the mean, within one standard error)."""
     import os
 
     work = Path(os.environ["LOPR_RECIPE_DIR"]) if os.environ.get("LOPR_RECIPE_DIR") else tmp_path
