@@ -190,17 +190,19 @@ def test_lopr_eval_bad_store(tmp_path):
 def test_is_recon_column_for_models_with_a_latent_space(synth_store, tmp_path):
     """A LOPR model (untrained, tiny) decodes through its VAE-GAN: lopr eval reports its IS_recon."""
     import csv as _csv
-    import json as _json
     from pathlib import Path as _Path
 
+    from conftest import tiny_vaegan_config
     from lopr_models.evaluate import evaluate, write_results
+    from lopr_models.models.lopr import LOPRConfig
     from lopr_models.registry import create_model
-    cfg = _json.loads((_Path(__file__).resolve().parents[1] / "configs" / "lopr_tiny.json").read_text())
-    model_cfg = cfg.get("model", cfg)
-    try:
-        model = create_model("lopr_deterministic", **{k: v for k, v in model_cfg.items() if k != "name"})
-    except TypeError:
-        model = create_model("lopr_deterministic")
+    from lopr_models.train_lopr import load_lopr_config
+
+    # the tiny config with the tiny VAE-GAN (the paper-size one took 100 s here)
+    fields, _, _ = load_lopr_config(_Path(__file__).resolve().parents[1] / "configs" / "lopr_tiny.json")
+    model = create_model("lopr_deterministic",
+                         config=LOPRConfig(**{**fields, "stochastic": False}, vaegan=tiny_vaegan_config()))
+    assert model.config.vaegan.base_channels == tiny_vaegan_config().base_channels
     res = evaluate(synth_store, None, ["fixed_frame", ("lopr_tiny", model)], horizons=(15,), samples=1,
                    max_sequences=4, speed_runs=2, recon_frames=20)
     fixed, lopr = res
