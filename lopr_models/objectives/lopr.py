@@ -96,6 +96,11 @@ class KLSchedule:
         return float(c.beta_start + (c.beta_end - c.beta_start) * frac)
 
 
+def first_future(observed: int) -> int:
+    """Index in ``pred`` (``pred[:, i]`` is frame ``i + 1``) of the first frame after the ``observed`` ones."""
+    return max(observed - 1, 0)
+
+
 def gaussian_kl(q_mean: Tensor, q_std: Tensor, p_mean: Tensor, p_std: Tensor) -> Tensor:
     """Elementwise ``KL(N(q_mean, q_std^2) || N(p_mean, p_std^2))`` (float32)."""
     qm, qs, pm, ps = (t.float() for t in (q_mean, q_std, p_mean, p_std))
@@ -110,7 +115,7 @@ def lopr_loss(out: dict, beta: float, cfg: LOPRLossConfig = LOPRLossConfig(), ob
     window that are context (with ``frames="future"`` only predictions of later frames count).
     """
     pred, target = out["pred"].float(), out["target"].float()
-    first = max(observed - 1, 0) if cfg.frames == "future" else 0      # pred[:, i] is frame i + 1
+    first = first_future(observed) if cfg.frames == "future" else 0
     pred, target = pred[:, first:], target[:, first:]
     if pred.shape[1] == 0:
         raise ValueError(f"no frame to score: the window has {out['pred'].shape[1] + 1} frames and "
@@ -135,7 +140,7 @@ def pick_decoded_frames(batch: int, n_pred: int, observed: int, count: int,
                         generator: torch.Generator | None = None, device=None) -> Tensor:
     """``(batch, count)`` indices into ``pred`` (``pred[:, i]`` is frame ``i + 1``) of distinct
     future frames per window, drawn uniformly (all future frames when ``count`` exceeds them)."""
-    first = max(observed - 1, 0)
+    first = first_future(observed)
     n_future = n_pred - first
     if n_future < 1:
         raise ValueError(f"no future frame to decode: {n_pred + 1} frames, {observed} observed")
