@@ -314,6 +314,9 @@ def measure_sweep(
     counts instead of the (faster, state-exact) 0 / 1 passes, see
     :func:`inverse_sensor_model`.
     """
+    # the ego footprint drawn by ``mark_ego``: the given box, or the nuScenes one when the
+    # pre-filter's ego box is switched off (None)
+    mark_box = ego_box if ego_box is not None else NUSCENES_EGO_BOX
     if ground_method == "radial" and not counts and not free_missing:
         # fused: pre-filter + radial binning in one pass, the labels in the ISM's first pass (same
         # results as the separate calls below; tests/test_ism.py)
@@ -323,7 +326,7 @@ def measure_sweep(
         p = _float_points(points)
         ox, oy = _check_origin(grid, origin_xy)
         m = _run_ism(p, pf.keep, ground, grid, ox, oy, counts=False, labels=(out[3], out[4]), n_real=p.shape[0],
-                     mark_ego=mark_ego, ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX)
+                     mark_ego=mark_ego, ego_box=mark_box)
         return SweepMeasurement(m, ground, pf)
     if ground_method == "radial":  # pre-filter and binning in one pass over the points
         pf, ground = prefilter_radial(points, ego_box=ego_box, z_range=z_range, max_range_m=max_range_m,
@@ -338,7 +341,7 @@ def measure_sweep(
         points, ground, origin_xy, grid,
         keep=pf.keep, free_missing=free_missing, missing_azimuths=missing_azimuths,
         returns=returns, n_azimuth_bins=n_azimuth_bins, mark_ego=mark_ego,
-        ego_box=ego_box if ego_box is not None else NUSCENES_EGO_BOX, counts=counts,
+        ego_box=mark_box, counts=counts,
     )
     return SweepMeasurement(m, ground, pf)
 

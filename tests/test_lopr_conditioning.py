@@ -387,7 +387,7 @@ ABLATION_VAEGAN = {
               "norm_groups": 8, "disc_channels": 16, "disc_max_channels": 64, "disc_layers": 2, "disc_scales": 2},
     "variant": "recon_kl_adv",
     "loss": {"beta": 0.001, "adv_weight": 0.01, "r1_every": 8, "perceptual": "feature_matching"},
-    "train": {"steps": 1000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 500,
+    "train": {"steps": 2000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 500,
               "image_every": 0, "log_every": 50, "keep_checkpoints": 1},
 }
 #: The stochastic LOPR of every row (a small one; camera rows train the tiny DINOv2 backbone from
@@ -396,8 +396,8 @@ ABLATION_VAEGAN = {
 ABLATION_LOPR = {
     "model": {"patch_grid": 2, "d_model": 132, "n_heads": 6, "n_layers": 3, "n_layers_prior": 3,
               "n_layers_posterior": 3, "d_ff": 528, "s_dim": 32, "dropout": 0.1, "residual": True},
-    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 1, "anneal_steps": 600},
-    "train": {"steps": 800, "batch_size": 16, "lr": 5e-4, "warmup_steps": 50, "lr_schedule": "cosine",
+    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 1, "anneal_steps": 1000},
+    "train": {"steps": 2000, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
               "augment": "reverse", "checkpoint_every": 400, "image_every": 0, "log_every": 50,
               "keep_checkpoints": 1},
 }
@@ -412,17 +412,21 @@ ABLATION_ROWS = {"lopr": None, "+trajectory": (0, 1, 0), "+maps": (1, 0, 0), "+c
                  "+trajectory +maps +cameras": (1, 1, 1)}
 
 
-def run_ablation(work: Path, say=print, quick: bool = False, vaegan: str | None = None) -> dict:
-    """The ablation: store -> VAE-GAN (or ``vaegan``, a checkpoint) -> latents -> one stochastic
-    LOPR per row -> ``lopr eval`` (best of 10, IS 5 -> 15 and 5 -> 30 on the val windows). Every
-    stage resumes / skips what ``work`` holds. ``quick``: a few steps of everything (a smoke run)."""
+def _row_dir(work: Path, label: str) -> Path:
+    return work / ("row_" + "".join(c for c in label if c.isalnum() or c == "_") or "lopr")
+
+
+def ablation_prepare(work: Path, say=print, quick: bool = False, vaegan: str | None = None,
+                     workers: int = 1) -> dict:
+    """Stages 1-3 of the ablation: the store (``workers`` scene processes), the VAE-GAN (trained
+    unless ``vaegan``, a checkpoint, is given) and the latents. Each stage is skipped when ``work``
+    already holds it. Returns ``{"vaegan": checkpoint, "times": {...}}``."""
     import time
 
-    from ogmkit.build import BuildConfig, build_store
+    from ogmkit.build import BuildConfig, LocalExecutor, build_store
     from ogmkit.sources.base import SourceSpec
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
 
-    from lopr_models.evaluate import evaluate
     from lopr_models.train import train_vaegan
 
     work.mkdir(parents=True, exist_ok=True)
@@ -431,9 +435,10 @@ def run_ablation(work: Path, say=print, quick: bool = False, vaegan: str | None 
     t0 = time.perf_counter()
     if not (store / "zarr.json").exists():
         st = dict(ABLATION_STORE, **({"n_scenes": 5, "seconds": 5.0} if quick else {}))
-        generate(work / "nuscenes", SynthConfig(**st, cameras=True))
+        if not (work / "nuscenes").exists():
+            generate(work / "nuscenes", SynthConfig(**st, cameras=True))
         build_store(SourceSpec("nuscenes", str(work / "nuscenes"), "v1.0-synth"), store,
-                    BuildConfig(camera_size=ABLATION_CAMERA_SIZE))
+                    BuildConfig(camera_size=ABLATION_CAMERA_SIZE), executor=LocalExecutor(workers))
     times["store_s"] = time.perf_counter() - t0
     say(f"store: {times['store_s']:.0f} s")
     vae_cfg = json.loads(json.dumps(ABLATION_VAEGAN))
@@ -452,31 +457,78 @@ def run_ablation(work: Path, say=print, quick: bool = False, vaegan: str | None 
     if not (work / "latents.zarr" / "zarr.json").exists():
         encode_store(vaegan, store, work / "latents.zarr", dtype="float32")
     times["encode_s"] = time.perf_counter() - t0
-    ckpts = {}
-    for label, mods in ABLATION_ROWS.items():
-        run = work / ("row_" + "".join(c for c in label if c.isalnum() or c == "_") or "lopr")
-        cond = None if mods is None else {**ABLATION_COND, "use_map": bool(mods[0]),
-                                           "use_trajectory": bool(mods[1]), "use_cameras": bool(mods[2])}
-        t0 = time.perf_counter()
-        s = train_lopr(store, work / "latents.zarr", vaegan, run, work / "lopr.json",
-                       model_config={"stochastic": True, "conditioning": cond}, split="train", device="cpu",
-                       progress=False)
-        times[f"{label}_s"] = time.perf_counter() - t0
-        ckpts[label] = s["checkpoint"]
-        say(f"{label}: {times[f'{label}_s']:.0f} s ({s['sec_per_step']:.3f} s/step)")
+    return {"vaegan": str(vaegan), "times": times}
+
+
+def ablation_train_row(work: Path, label: str, vaegan: str, say=print) -> dict:
+    """Stage 4 for one row of ``ABLATION_ROWS`` (resumes a run ``work`` holds). Returns the
+    trainer's summary plus ``seconds``."""
+    import time
+
+    mods = ABLATION_ROWS[label]
+    cond = None if mods is None else {**ABLATION_COND, "use_map": bool(mods[0]),
+                                       "use_trajectory": bool(mods[1]), "use_cameras": bool(mods[2])}
     t0 = time.perf_counter()
-    labels = list(ckpts)
-    res = evaluate(store, "val", [(lab, R.load_checkpoint(ckpts[lab])) for lab in labels] + ["fixed_frame"],
+    s = train_lopr(work / "data.zarr", work / "latents.zarr", vaegan, _row_dir(work, label), work / "lopr.json",
+                   model_config={"stochastic": True, "conditioning": cond}, split="train", device="cpu",
+                   progress=False)
+    s = dict(s, seconds=time.perf_counter() - t0)
+    say(f"{label}: {s['seconds']:.0f} s ({s['sec_per_step']:.3f} s/step)")
+    return s
+
+
+def ablation_evaluate(work: Path, labels, quick: bool = False, fixed_frame: bool = True) -> dict:
+    """Stage 5: ``lopr eval`` (best of 10, IS 5 -> 15 and 5 -> 30) of the rows ``labels`` (trained
+    in ``work``) and the fixed frame on the val windows. The windows depend only on the store, so
+    evaluations of disjoint rows (e.g. in parallel processes) can be merged. Returns label ->
+    ``ModelResult``."""
+    from lopr_models.evaluate import evaluate
+    from lopr_models.train import RunDir
+
+    labels = list(labels)
+    models = [(lab, R.load_checkpoint(RunDir.resolve_checkpoint(_row_dir(work, lab)))) for lab in labels]
+    res = evaluate(work / "data.zarr", "val", models + (["fixed_frame"] if fixed_frame else []),
                    horizons=(15, 30), samples=2 if quick else 10, max_sequences=4 if quick else 20,
                    batch_size=4, speed_runs=1)
+    return dict(zip(labels + (["fixed_frame"] if fixed_frame else []), res))
+
+
+def ablation_table(results: dict, times: dict | None = None) -> dict:
+    """The figures of the table from label -> ``ModelResult``: IS mean and standard error per
+    horizon, and each row's paired difference to the unconditioned ``lopr`` row and to the fixed
+    frame (``paired_difference``: window by window, negative = better)."""
+    from lopr_models.evaluate import paired_difference
+
+    out: dict = {"windows": {h: next(iter(results.values())).horizons[h].n_sequences for h in (15, 30)}}
+    for h in (15, 30):
+        key = f"is_5_{h}"
+        out[key] = {lab: r.horizons[h].is_mean for lab, r in results.items()}
+        out[key + "_sem"] = {lab: r.horizons[h].is_sem for lab, r in results.items()}
+        for ref in ("lopr", "fixed_frame"):
+            if ref in results:
+                out[f"{key}_minus_{ref}"] = {lab: paired_difference(r.horizons[h], results[ref].horizons[h])
+                                             for lab, r in results.items() if lab != ref}
+    out["is_recon"] = {lab: r.is_recon for lab, r in results.items()}
+    out["hz"] = {lab: r.hz for lab, r in results.items()}
+    if times is not None:
+        out["times"] = times
+    return out
+
+
+def run_ablation(work: Path, say=print, quick: bool = False, vaegan: str | None = None, workers: int = 1) -> dict:
+    """The ablation: store -> VAE-GAN (or ``vaegan``, a checkpoint) -> latents -> one stochastic
+    LOPR per row -> ``lopr eval`` (best of 10, IS 5 -> 15 and 5 -> 30 on the val windows). Every
+    stage resumes / skips what ``work`` holds. ``quick``: a few steps of everything (a smoke run)."""
+    import time
+
+    prep = ablation_prepare(work, say, quick, vaegan, workers)
+    times = prep["times"]
+    for label in ABLATION_ROWS:
+        times[f"{label}_s"] = ablation_train_row(work, label, prep["vaegan"], say)["seconds"]
+    t0 = time.perf_counter()
+    results = ablation_evaluate(work, ABLATION_ROWS, quick)
     times["eval_s"] = time.perf_counter() - t0
-    labels.append("fixed_frame")
-    out = {"is_5_15": {lab: r.horizons[15].is_mean for lab, r in zip(labels, res)},
-           "is_5_15_sem": {lab: r.horizons[15].is_sem for lab, r in zip(labels, res)},
-           "is_5_30": {lab: r.horizons[30].is_mean for lab, r in zip(labels, res)},
-           "is_5_30_sem": {lab: r.horizons[30].is_sem for lab, r in zip(labels, res)},
-           "windows": {h: res[0].horizons[h].n_sequences for h in (15, 30)},
-           "hz": {lab: r.hz for lab, r in zip(labels, res)}, "times": times}
+    out = ablation_table(results, times)
     say(json.dumps(out, indent=2))
     return out
 
