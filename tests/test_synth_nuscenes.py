@@ -166,3 +166,48 @@ def test_generation_is_deterministic_and_refuses_to_clobber(tmp_path):
     with pytest.raises(FileExistsError, match="exists and is not empty"):
         generate(a, cfg)
     assert not (tmp_path / "a.partial").exists()
+
+
+def test_agents_beyond_the_grid_show_in_the_front_camera_before_they_enter_it():
+    # What camera conditioning can use (docs/conditioning.md): an agent that is still beyond the
+    # 42.7 m L-OGM square, ahead of the ego, is already drawn by CAM_FRONT (it changes the image)
+    # and enters the grid a few seconds later.
+    from ogmkit.grid import DEFAULT_GRID
+    from ogmkit.synth.agents import KIND_EGO, simulate
+    from ogmkit.synth.sensors import ego_pose_matrix, nuscenes_cameras, render_camera
+    from ogmkit.synth.world import BoxSet, stable_seed
+    from ogmkit.synth.write_nuscenes import get_world
+
+    cfg = SynthConfig(n_scenes=1, seconds=10.0, seed=11)
+    front = next(c for c in nuscenes_cameras(160, 90) if c.channel == "CAM_FRONT")
+    found, seen = [], set()
+    for index in range(cfg.n_scenes):
+        world = get_world(cfg.location_of(index), cfg.seed, cfg.world_size_m)
+        agents = simulate(world, stable_seed("scene", cfg.seed, index), cfg.seconds)
+        for t in np.arange(0.0, cfg.seconds - 3.0, 0.5):
+            pose, _ = agents.state_at(t)
+            T = ego_pose_matrix(world, *pose[0])
+            inv = np.linalg.inv(T)
+            for a in np.nonzero(agents.kind != KIND_EGO)[0]:
+                p = inv @ np.array([*pose[a, :2], T[2, 3], 1.0])
+                ahead = 25.0 < p[0] < 60.0 and abs(p[1]) < 0.5 * p[0]     # inside CAM_FRONT's view
+                if (index, a) in seen or not ahead or DEFAULT_GRID.contains(p[None, :2])[0]:
+                    continue
+                later = [agents.state_at(t + dt)[0] for dt in np.arange(0.5, 3.01, 0.5)]
+                inside = [DEFAULT_GRID.contains((np.linalg.inv(ego_pose_matrix(world, *q[0]))
+                                                 @ np.array([*q[a, :2], 0.0, 1.0]))[None, :2])[0] for q in later]
+                if not any(inside):
+                    continue
+                seen.add((index, a))
+                boxes = BoxSet.concat([world.static, agents.boxes_at(world, t)])
+                keep = boxes.inst != a
+                without = BoxSet(boxes.params[keep], boxes.cls[keep], boxes.inst[keep], boxes.color[keep],
+                                 boxes.reflect[keep])
+                diff = np.abs(render_camera(world, boxes, T, front).astype(int)
+                              - render_camera(world, without, T, front).astype(int)).sum(-1) > 0
+                found.append((index, float(t), int(a), round(float(p[0]), 1), int(diff.sum())))
+    assert len(found) >= 4, found
+    # most are in sight (at least 10 of the 160 x 90 pixels are theirs); the others are hidden behind
+    # nearer traffic or scenery
+    visible = [f for f in found if f[-1] >= 10]
+    assert len(visible) >= len(found) / 2, found
