@@ -407,6 +407,10 @@ ABLATION_COND = {"map_channels": [16, 32, 64], "map_grid": 2, "trajectory_hidden
                  "camera_backbone_trainable": True, "camera_image_size": ABLATION_CAMERA_SIZE, "camera_dim": 32,
                  "camera_heads": 4, "camera_cross_view_layers": 1, "camera_time_layers": 1, "camera_view_grid": 1,
                  "fusion_heads": 4}
+#: Camera rows follow the paper's two stages: a deterministic LOPR with the row's conditioning is
+#: trained this many steps first; its conditioning encoder then initialises the stochastic row's,
+#: where it stays frozen (``train.init_conditioning`` / ``freeze_conditioning``).
+ABLATION_CAMERA_PRETRAIN_STEPS = 500
 #: Table rows: label -> modalities (map, trajectory, cameras).
 ABLATION_ROWS = {"lopr": None, "+trajectory": (0, 1, 0), "+maps": (1, 0, 0), "+cameras": (0, 0, 1),
                  "+trajectory +maps +cameras": (1, 1, 1)}
@@ -436,7 +440,7 @@ def ablation_prepare(work: Path, say=print, quick: bool = False, vaegan: str | N
     if not (store / "zarr.json").exists():
         st = dict(ABLATION_STORE, **({"n_scenes": 5, "seconds": 5.0} if quick else {}))
         if not (work / "nuscenes").exists():
-            generate(work / "nuscenes", SynthConfig(**st, cameras=True))
+            generate(work / "nuscenes", SynthConfig(**st, cameras=True), workers=workers)
         build_store(SourceSpec("nuscenes", str(work / "nuscenes"), "v1.0-synth"), store,
                     BuildConfig(camera_size=ABLATION_CAMERA_SIZE), executor=LocalExecutor(workers))
     times["store_s"] = time.perf_counter() - t0
@@ -461,17 +465,28 @@ def ablation_prepare(work: Path, say=print, quick: bool = False, vaegan: str | N
 
 
 def ablation_train_row(work: Path, label: str, vaegan: str, say=print) -> dict:
-    """Stage 4 for one row of ``ABLATION_ROWS`` (resumes a run ``work`` holds). Returns the
-    trainer's summary plus ``seconds``."""
+    """Stage 4 for one row of ``ABLATION_ROWS`` (resumes a run ``work`` holds). A row with cameras
+    first trains its deterministic stage (``ABLATION_CAMERA_PRETRAIN_STEPS``, run directory
+    ``<row>_det``). Returns the stochastic run's summary plus ``seconds`` (both stages)."""
     import time
 
     mods = ABLATION_ROWS[label]
     cond = None if mods is None else {**ABLATION_COND, "use_map": bool(mods[0]),
                                        "use_trajectory": bool(mods[1]), "use_cameras": bool(mods[2])}
+    run, cfg = _row_dir(work, label), work / "lopr.json"
+    common = dict(split="train", device="cpu", progress=False)
     t0 = time.perf_counter()
-    s = train_lopr(work / "data.zarr", work / "latents.zarr", vaegan, _row_dir(work, label), work / "lopr.json",
-                   model_config={"stochastic": True, "conditioning": cond}, split="train", device="cpu",
-                   progress=False)
+    if mods is not None and mods[2]:
+        lopr_cfg = json.loads(cfg.read_text())
+        steps = min(ABLATION_CAMERA_PRETRAIN_STEPS, lopr_cfg["train"]["steps"])
+        det = train_lopr(work / "data.zarr", work / "latents.zarr", vaegan, run.with_name(run.name + "_det"), cfg,
+                         model_config={"stochastic": False, "conditioning": cond}, steps=steps, **common)
+        say(f"{label}, deterministic stage: {time.perf_counter() - t0:.0f} s ({det['sec_per_step']:.3f} s/step)")
+        lopr_cfg["train"].update(init_conditioning=str(det["checkpoint"]), freeze_conditioning=True)
+        cfg = run.with_name(run.name + "_stage2.json")
+        cfg.write_text(json.dumps(lopr_cfg, indent=2))
+    s = train_lopr(work / "data.zarr", work / "latents.zarr", vaegan, run, cfg,
+                   model_config={"stochastic": True, "conditioning": cond}, **common)
     s = dict(s, seconds=time.perf_counter() - t0)
     say(f"{label}: {s['seconds']:.0f} s ({s['sec_per_step']:.3f} s/step)")
     return s
