@@ -63,6 +63,13 @@ def _source_scenes(path: Path, scenes: Sequence[str] | None) -> list[str]:
 
     have = complete_scenes(path)
     if scenes is None:
+        if not have:
+            from ogmkit.store import StoreLock
+
+            writer = StoreLock.holder(path)
+            raise ValueError(f"{path} has no complete scene to encode"
+                             + (f": a build is still writing it ({writer}); encode when it is done"
+                                if writer else " (build it with `ogmkit build`)"))
         return have
     missing = [s for s in scenes if s not in have]
     if missing:

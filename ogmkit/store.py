@@ -64,6 +64,22 @@ class StoreLock:
         self._fh = fh
         return self
 
+    @staticmethod
+    def holder(path: str | Path) -> str | None:
+        """Who holds the writer lock of the store at ``path`` (``"pid N on HOST"``), or None when no
+        build is writing it. Takes no lock."""
+        lock = Path(path) / ".ogmkit.lock"
+        if not lock.is_file():
+            return None
+        with open(lock, "a+") as fh:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fh.seek(0)
+                return fh.read().strip() or "another process"
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        return None
+
     def __exit__(self, *exc):
         if self._fh is not None:
             fcntl.flock(self._fh.fileno(), fcntl.LOCK_UN)

@@ -560,8 +560,7 @@ def run_recipe(work: Path, say=print) -> dict:
     say(f"VAE-GAN: {times['vaegan_s']:.0f} s, IS_recon {rec['is_recon']:.2f} (fixed frame at k=1: "
         f"{rec['is_fixed_frame']:.2f})")
     t0 = time.perf_counter()
-    if not (work / "latents.zarr" / "zarr.json").exists():
-        encode_store(vae["checkpoint"], store, work / "latents.zarr", dtype="float32")
+    encode_store(vae["checkpoint"], store, work / "latents.zarr", dtype="float32")   # skips encoded scenes
     times["encode_s"] = time.perf_counter() - t0
     ckpts = {}
     for name, stochastic, steps in (("lopr", True, None), ("lopr_deterministic", False, None),

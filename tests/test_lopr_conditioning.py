@@ -458,8 +458,7 @@ def ablation_prepare(work: Path, say=print, quick: bool = False, vaegan: str | N
                                   progress=False)["checkpoint"])
     times["vaegan_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if not (work / "latents.zarr" / "zarr.json").exists():
-        encode_store(vaegan, store, work / "latents.zarr", dtype="float32")
+    encode_store(vaegan, store, work / "latents.zarr", dtype="float32")   # skips encoded scenes
     times["encode_s"] = time.perf_counter() - t0
     return {"vaegan": str(vaegan), "times": times}
 

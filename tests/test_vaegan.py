@@ -386,6 +386,23 @@ def test_encode_store_is_aligned_with_the_source(tiny_run, synth_store, tmp_path
         encode_store(tiny_run["checkpoint"], synth_store, out, dtype="float32" if dtype == "float16" else "float16")
 
 
+def test_encode_store_refuses_a_store_without_complete_scenes(tiny_run, tmp_path):
+    from ogmkit.grid import DEFAULT_GRID
+    from ogmkit.store import StoreLock, create_or_open
+
+    store = tmp_path / "building.zarr"
+    create_or_open(store, DEFAULT_GRID, "nuscenes")                  # a build that has not finished a scene
+    assert StoreLock.holder(store) is None
+    with pytest.raises(ValueError, match="no complete scene.*ogmkit build"):
+        encode_store(tiny_run["checkpoint"], store, tmp_path / "lat.zarr")
+    with StoreLock(store):
+        assert StoreLock.holder(store).startswith("pid ")
+        with pytest.raises(ValueError, match=r"building.zarr has no complete scene.*still writing it \(pid "):
+            encode_store(tiny_run["checkpoint"], store, tmp_path / "lat.zarr")
+    assert StoreLock.holder(store) is None
+    assert not (tmp_path / "lat.zarr").exists()                      # nothing half-written
+
+
 def test_reconstruction_is_reports_recon_and_fixed_frame(tiny_run, synth_store):
     from lopr_models.metrics import image_similarity
     from ogmkit.store import SceneReader, open_store
