@@ -500,11 +500,12 @@ def ablation_evaluate(work: Path, labels, quick: bool = False, fixed_frame: bool
     from lopr_models.train import RunDir
 
     labels = list(labels)
+    baseline = ["fixed_frame"] if fixed_frame else []
     models = [(lab, R.load_checkpoint(RunDir.resolve_checkpoint(_row_dir(work, lab)))) for lab in labels]
-    res = evaluate(work / "data.zarr", "val", models + (["fixed_frame"] if fixed_frame else []),
+    res = evaluate(work / "data.zarr", "val", models + baseline,
                    horizons=(15, 30), samples=2 if quick else 10, max_sequences=4 if quick else 20,
                    batch_size=4, speed_runs=1)
-    return dict(zip(labels + (["fixed_frame"] if fixed_frame else []), res))
+    return dict(zip(labels + baseline, res))
 
 
 def ablation_table(results: dict, times: dict | None = None) -> dict:
