@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-EXTRAS ?= nuscenes,waymo,ground,viz,dist,dev
+EXTRAS ?= models,nuscenes,waymo,ground,viz,dist,dev
 DEMO_DIR ?= demo_out
 
 .PHONY: install demo test test-slow bench clean
@@ -23,8 +23,11 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 install: $(STAMP)
 
+# ogmkit makes the data (no torch needed); lopr_models evaluates a forecaster on it.
 demo: install
 	$(BIN)/python -m ogmkit.demo --out $(DEMO_DIR)
+	$(BIN)/lopr eval --data $(DEMO_DIR)/data.zarr --split all --models fixed_frame --horizons 15,30 \
+		--samples 1 --max-sequences 40 --gifs 2 --out $(DEMO_DIR)/results
 
 test: install
 	$(BIN)/python -m pytest -q

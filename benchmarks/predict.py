@@ -38,7 +38,7 @@ roll-out cannot go faster.
 Memory (MiB): on CUDA ``torch.cuda.max_memory_allocated`` during one stochastic K = 1 forecast
 after ``reset_peak_memory_stats`` (weights, input, activations, output); on the CPU the
 parameters + buffers + input plus the peak growth of the resident set size during one forecast
-(:func:`lopr_models.evaluate.measure_memory`). ``peak_memory_10_samples_mb`` is the same for K = 10.
+(:func:`lopr_models.evaluation.measure_memory`). ``peak_memory_10_samples_mb`` is the same for K = 10.
 
 Models are paper size (``LOPRConfig()``: 3 x 6 layers, 6 heads, d_model 264, about 15.5 M
 parameters) with random weights: speed does not depend on the values. The VAE-GAN is the paper-size
@@ -66,9 +66,8 @@ if str(REPO) not in sys.path:
 from _common import cpu_name  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
 
 def vaegan_config(spec: str):
-    from lopr_models import registry as R
     from lopr_models.models.vaegan import VAEGANConfig
-    from lopr_models.train import load_vaegan_config
+    from lopr_models.training import load_vaegan_config
 
     if spec == "paper":
         return VAEGANConfig(), None
@@ -88,13 +87,12 @@ CONDITIONING = {
 
 
 def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none"):
-    from lopr_models import registry as R
-    from lopr_models.models import lopr as _lopr  # noqa: F401  (registers the LOPR models)
+    from lopr_models import create_model
     from lopr_models.models.lopr import LOPRConfig
 
     torch.manual_seed(0)
     name = "lopr" if stochastic else "lopr_deterministic"
-    model = R.create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg,
+    model = create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg,
                                                    conditioning=CONDITIONING[conditioning]))
     with torch.no_grad():                      # a moving roll-out (the head is zero-initialised)
         model.out_head.weight.normal_(0, 0.02)
@@ -130,7 +128,7 @@ def time_call(fn, device, runs: int, max_seconds: float) -> dict:
 
 
 def memory_mb(model, obs, k: int, cond, device) -> float:
-    from lopr_models.evaluate import _cpu_peak_growth
+    from lopr_models.evaluation.profiling import _cpu_peak_growth
 
     g = torch.Generator(device=device).manual_seed(0)
     with torch.inference_mode():

@@ -8,7 +8,6 @@ scenes that are already complete, so a killed build resumes where it stopped.
 """
 from __future__ import annotations
 
-import json
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -316,33 +315,3 @@ def summary_dict(reports: list[SceneReport]) -> dict:
     return dict(built=sum(r.status == "built" for r in reports), skipped=sum(r.status == "skipped" for r in reports),
                 failed=sum(r.status == "failed" for r in reports), frames=sum(r.frames for r in reports),
                 seconds=round(sum(r.seconds for r in reports), 2))
-
-
-def load_manifest_scenes(split: str, kind: str, available: list[str] | None = None) -> list[str]:
-    """Scene names of a split: a path to a JSON/text list of names, or a split name in
-    ``manifests/<kind>_splits.json`` or ``manifests/synthetic_splits.json`` (the first manifest whose
-    split names scenes of ``available``, when given). Raises ValueError when nothing matches."""
-    p = Path(split)
-    if p.exists():
-        if p.suffix == ".json":
-            data = json.loads(p.read_text())
-            names = list(data) if isinstance(data, list) else list(data["scenes"])
-        else:
-            names = [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-        return [n for n in names if available is None or n in available]
-    manifests = Path(__file__).resolve().parents[1] / "manifests"
-    known = []
-    for f in (manifests / f"{kind}_splits.json", manifests / "synthetic_splits.json"):
-        if f.exists():
-            data = json.loads(f.read_text())
-            known += list(data["splits"])
-            if split in data["splits"]:
-                names = list(data["splits"][split])
-                if available is None:
-                    return names
-                names = [n for n in names if n in available]
-                if names:
-                    return names
-    if split in known:
-        raise ValueError(f"split {split!r} names none of the dataset's scenes")
-    raise ValueError(f"unknown split {split!r}: not a file, and not one of {sorted(set(known))} in manifests/")

@@ -2,8 +2,9 @@
 
 Steps (each later capability joins here): generate a synthetic nuScenes dataroot (2 scenes x 20 s),
 open it with the official devkit, render a keyframe (LiDAR by class + six cameras), build the L-OGM
-store (OGMs, cameras, maps), validate it, render each scene as a GIF and a frame as a PNG, and
-evaluate the fixed-frame baseline with the results table and forecast GIFs.
+store (OGMs, cameras, maps), validate it, and render each scene as a GIF and a frame as a PNG. ogmkit
+never imports the model zoo: ``make demo`` then runs ``lopr eval`` on the store (the fixed-frame
+baseline's results table and forecast GIFs).
 A rerun reuses a complete dataroot generated with the same parameters and resumes the store.
 """
 from __future__ import annotations
@@ -33,14 +34,14 @@ def main(argv=None):
         from dataclasses import asdict
         reuse = old.get("config") == json.loads(json.dumps(asdict(cfg)))
     if reuse:
-        print(f"[1/6] reusing the synthetic dataroot at {root}")
+        print(f"[1/5] reusing the synthetic dataroot at {root}")
         manifest = json.loads(manifest_path.read_text())
     else:
-        print(f"[1/6] generating {a.scenes} synthetic scenes x {a.seconds:.0f} s in nuScenes format ...", flush=True)
+        print(f"[1/5] generating {a.scenes} synthetic scenes x {a.seconds:.0f} s in nuScenes format ...", flush=True)
         manifest = generate(root, cfg, workers=a.workers, overwrite=True)
         print(f"      {manifest['bytes'] / 1e6:.0f} MB, {manifest['mean_points_per_sweep']:.0f} points per sweep, "
               f"{manifest['total_seconds']:.0f} s")
-    print("[2/6] opening it with the official nuscenes-devkit ...", flush=True)
+    print("[2/5] opening it with the official nuscenes-devkit ...", flush=True)
     from nuscenes.nuscenes import NuScenes
     nusc = NuScenes(version=cfg.version, dataroot=str(root), verbose=False)
     for s in nusc.scene:
@@ -48,11 +49,11 @@ def main(argv=None):
         print(f"      {s['name']}: {loc}, {s['nbr_samples']} keyframes; {s['description']}")
     print(f"      {len(nusc.sample_data)} sample_data, {len(nusc.sample_annotation)} annotations, "
           f"{len(nusc.lidarseg)} lidarseg label files")
-    print("[3/6] rendering a keyframe ...", flush=True)
+    print("[3/5] rendering a keyframe ...", flush=True)
     from .synth.preview import render_keyframe
     pics = [render_keyframe(root, cfg.version, out / f"keyframe_{s['name']}.png", sample_index=10, scene_index=i)
             for i, s in enumerate(nusc.scene)]
-    print("[4/6] building the L-OGM store (ogmkit build nuscenes) ...", flush=True)
+    print("[4/5] building the L-OGM store (ogmkit build nuscenes) ...", flush=True)
     from .build import BuildConfig, LocalExecutor, build_store, summary_dict
     from .sources.base import SourceSpec
     from .store import validate_store
@@ -63,25 +64,19 @@ def main(argv=None):
     print(f"      {s['built']} built, {s['skipped']} skipped, {s['failed']} failed, {s['frames']} frames")
     faults = validate_store(store)
     print("      ogmkit validate: " + ("valid" if not faults else "; ".join(faults)))
-    print("[5/6] rendering the scenes (ogmkit viz) ...", flush=True)
+    print("[5/5] rendering the scenes (ogmkit viz) ...", flush=True)
     from .viz import render_scene
     anims = [render_scene(store, r.name, out / f"{r.name}.gif", stride=2, maps=True, trajectory_s=2.0)
              for r in reports if r.status != "failed"]
     frame = render_scene(store, reports[0].name, out / "frame.png", frames=slice(200, 201), cameras=True,
                          maps=True, trajectory_s=3.0)
-    print("[6/6] evaluating the fixed-frame baseline (lopr eval) ...", flush=True)
-    from lopr_models.evaluate import evaluate, write_results
-    results_dir = out / "results"
-    results = evaluate(store, None, ["fixed_frame"], horizons=(15, 30), samples=1, max_sequences=40,
-                       gifs=2, out=results_dir)
-    paths = write_results(results, results_dir, (15, 30), meta={"store": str(store)})
-    print((results_dir / "results.md").read_text())
     print(f"\ndone in {time.perf_counter() - t0:.0f} s. Outputs:")
     print(f"  dataroot : {root}   (NuScenes(version='{cfg.version}', dataroot='{root}'))")
     print(f"  store    : {store}   (ogmkit info {store})")
     for pic in pics + anims + [frame]:
         print(f"  picture  : {pic}")
-    print(f"  results  : {results_dir / 'results.md'}, {results_dir / 'results.csv'}, GIFs in {results_dir / 'gifs'}")
+    print(f"  next     : lopr eval --data {store} --split all --models fixed_frame --out {out / 'results'}"
+          "   (make demo runs it)")
 
 
 if __name__ == "__main__":

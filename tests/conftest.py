@@ -50,7 +50,7 @@ def tiny_vaegan_config():
     """``configs/vaegan_tiny.json`` with feature-matching perceptual loss (no LPIPS weights here)."""
     import dataclasses
 
-    from lopr_models.train import load_vaegan_config
+    from lopr_models.training import load_vaegan_config
 
     m, _ = load_vaegan_config(REPO / "configs" / "vaegan_tiny.json")
     return dataclasses.replace(m, loss=dataclasses.replace(m.loss, perceptual="feature_matching"))
@@ -61,11 +61,11 @@ def vaegan_ckpt(tmp_path_factory) -> Path:
     """An untrained tiny VAE-GAN checkpoint (seed 0; the mechanics do not need a trained one)."""
     import torch
 
-    from lopr_models import registry as R
+    from lopr_models import checkpoint as CK, models as MZ, registry as R
 
     torch.manual_seed(0)
-    v = R.create_model("vaegan", config=tiny_vaegan_config())
-    return R.save_checkpoint(v, tmp_path_factory.mktemp("vaegan") / "ckpt")
+    v = MZ.create_model("vaegan", config=tiny_vaegan_config())
+    return CK.save_checkpoint(v, tmp_path_factory.mktemp("vaegan") / "ckpt")
 
 
 @pytest.fixture(scope="session")

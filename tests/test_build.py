@@ -15,7 +15,8 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import REAL_NUSCENES, require
-from ogmkit.build import BuildConfig, DaskExecutor, build_scene, build_store, load_manifest_scenes
+from ogmkit.build import BuildConfig, DaskExecutor, build_scene, build_store
+from ogmkit.splits import scenes_of_split
 from ogmkit.cli.main import app
 from ogmkit.schema import MAP_LAYERS
 from ogmkit.sources.base import SourceError, SourceSpec
@@ -276,10 +277,10 @@ def test_missing_table_and_unknown_version_are_clear_errors(broken, tmp_path):
 
 
 def test_split_selection(synth_nuscenes, tmp_path):
-    assert load_manifest_scenes("train", "nuscenes", ["synth-0000", "synth-0001", "synth-0004"]) == \
+    assert scenes_of_split("train", "nuscenes", ["synth-0000", "synth-0001", "synth-0004"]) == \
         ["synth-0000", "synth-0001"]
-    assert "scene-0523" in load_manifest_scenes("train", "nuscenes") + load_manifest_scenes("val", "nuscenes")
-    assert len(load_manifest_scenes("train", "nuscenes")) == 700 and len(load_manifest_scenes("val", "nuscenes")) == 150
+    assert "scene-0523" in scenes_of_split("train", "nuscenes") + scenes_of_split("val", "nuscenes")
+    assert len(scenes_of_split("train", "nuscenes")) == 700 and len(scenes_of_split("val", "nuscenes")) == 150
     r = _build(synth_nuscenes, tmp_path / "o.zarr", "--split", "nonexistent")
     assert r.exit_code == 2 and "unknown split" in flat(r.output)
     lst = tmp_path / "scenes.txt"

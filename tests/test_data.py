@@ -176,9 +176,9 @@ def test_one_slice_per_array(synth_store):
 def test_pickle_drops_handles(synth_store):
     ds = D.OGMSequenceDataset(synth_store)
     a = ds[0]["ogm"]
-    assert ds._handles
+    assert ds.store_index._handles
     clone = pickle.loads(pickle.dumps(ds))
-    assert clone._handles == {}
+    assert clone.store_index._handles == {}
     np.testing.assert_array_equal(clone[0]["ogm"].numpy(), a.numpy())
 
 

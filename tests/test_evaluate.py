@@ -14,9 +14,9 @@ from typer.testing import CliRunner
 from lopr_models import metrics as M
 from lopr_models.cli import app
 from lopr_models.data import OGMSequenceDataset
-from lopr_models.evaluate import evaluate, measure_memory, measure_speed, paired_difference, write_results
+from lopr_models.evaluation import evaluate, measure_memory, measure_speed, paired_difference, write_results
 from lopr_models.models import Predictor
-from lopr_models.registry import create_model, save_checkpoint
+from lopr_models import create_model, save_checkpoint
 
 runner = CliRunner()
 
@@ -193,10 +193,10 @@ def test_is_recon_column_for_models_with_a_latent_space(synth_store, tmp_path):
     from pathlib import Path as _Path
 
     from conftest import tiny_vaegan_config
-    from lopr_models.evaluate import evaluate, write_results
+    from lopr_models.evaluation import evaluate, write_results
     from lopr_models.models.lopr import LOPRConfig
-    from lopr_models.registry import create_model
-    from lopr_models.train_lopr import load_lopr_config
+    from lopr_models import create_model
+    from lopr_models.training.lopr import load_lopr_config
 
     # the tiny config with the tiny VAE-GAN (the paper-size one took 100 s here)
     fields, _, _ = load_lopr_config(_Path(__file__).resolve().parents[1] / "configs" / "lopr_tiny.json")

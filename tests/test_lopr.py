@@ -15,15 +15,16 @@ import torch
 from typer.testing import CliRunner
 
 from conftest import tiny_vaegan_config
-from lopr_models import registry as R
-from lopr_models.cli_lopr import app as lopr_app
+from lopr_models import checkpoint as CK, models as MZ, registry as R
+from lopr_models.cli import app as lopr_app
 from lopr_models.encode import encode_store
-from lopr_models.latents import LatentWindowDataset, WindowSampler, latent_stats
+from lopr_models.data.latents import LatentWindowDataset, latent_stats
+from lopr_models.data.samplers import StepBatchSampler, permutation_order
 from lopr_models.models.lopr import LOPR, LOPRConfig, sinusoidal_encoding
 from lopr_models.objectives.lopr import (KLSchedule, LOPRLossConfig, decoded_bce, gaussian_kl, lopr_loss,
                                          pick_decoded_frames)
-from lopr_models.train import CSVLogger
-from lopr_models.train_lopr import check_latents_match, load_lopr_config, train_lopr
+from lopr_models.training.logs import CSVLogger
+from lopr_models.training.lopr import check_latents_match, load_lopr_config, train_lopr
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "lopr_tiny.json"
@@ -40,7 +41,7 @@ def make_model(name: str = "lopr", seed: int = 0, **over) -> LOPR:
     if name == "lopr_deterministic":        # a given config replaces the variant's defaults
         over.setdefault("stochastic", False)
     torch.manual_seed(seed)
-    model = R.create_model(name, config=tiny_config(**over))
+    model = MZ.create_model(name, config=tiny_config(**over))
     with torch.no_grad():
         model.out_head.weight.normal_(0, 0.05)
         model.out_head.bias.normal_(0, 0.05)
@@ -78,11 +79,11 @@ def tiny_run(synth_store, latents, vaegan_ckpt, tmp_path_factory) -> dict:
 # ------------------------------------------------------------------------------------------------
 
 def test_registered_and_paper_size():
-    assert {"lopr", "lopr_deterministic"} <= set(R.list_models("lopr*"))
+    assert {"lopr", "lopr_deterministic"} <= set(MZ.list_models("lopr*"))
     cfg = LOPRConfig()
     assert cfg.latent_shape == (64, 4, 4) and cfg.num_patches == 4 and cfg.token_dim == 256
     assert (cfg.d_model, cfg.n_heads, cfg.n_layers, cfg.n_layers_prior, cfg.n_layers_posterior) == (264, 6, 6, 6, 6)
-    assert R.get_model_entry("lopr_deterministic").make_config().stochastic is False
+    assert MZ.get_model_entry("lopr_deterministic").make_config().stochastic is False
     # Count the transformers at paper size next to a small VAE-GAN with the paper's latent shape.
     small_vae = dataclasses.replace(tiny_vaegan_config(), latent_channels=64)
     fields, _, _ = load_lopr_config(PAPER)
@@ -137,7 +138,7 @@ def test_shapes_range_and_deterministic_copies():
 
 def test_untrained_residual_model_repeats_the_last_latent():
     torch.manual_seed(0)
-    model = R.create_model("lopr", config=tiny_config()).eval()       # zero-initialised head
+    model = MZ.create_model("lopr", config=tiny_config()).eval()       # zero-initialised head
     z = torch.randn(2, 5, 16, 4, 4)
     with torch.inference_mode():
         out = model.rollout(z, 6, generator=gen(0))
@@ -266,7 +267,7 @@ def test_latent_windows_are_aligned_with_the_ogm_windows(latents, synth_store, v
     ds = LatentWindowDataset(latents, synth_store, augment="reverse", seed=0, ogm=True)
     ref = OGMSequenceDataset(synth_store, observed=5, future=15)
     assert ds.windows == ref.windows and len(ds) == 22 and ds.latent_shape == (16, 4, 4)
-    vae = R.load_checkpoint(vaegan_ckpt)
+    vae = CK.load_checkpoint(vaegan_ckpt)
     item = ds.get(3, augmentation=0)
     assert item["latent"].shape == (20, 16, 4, 4) and item["ogm"].shape == (20, 128, 128)
     assert torch.equal(item["ogm"], ref[3]["ogm"]) and torch.equal(item["location"], ref[3]["location"])
@@ -285,7 +286,7 @@ def test_latent_windows_are_aligned_with_the_ogm_windows(latents, synth_store, v
     assert mean.shape == std.shape == (16,) and bool((std > 0).all())
     check_latents_match(vae, ds)
     torch.manual_seed(1)
-    other = R.create_model("vaegan", config=tiny_vaegan_config()).eval()
+    other = MZ.create_model("vaegan", config=tiny_vaegan_config()).eval()
     with pytest.raises(ValueError, match="not written by this VAE-GAN"):
         check_latents_match(other, ds)
     online = LatentWindowDataset(None, synth_store, augment="online", seed=0)
@@ -294,19 +295,26 @@ def test_latent_windows_are_aligned_with_the_ogm_windows(latents, synth_store, v
     assert len({int(online.get(i)["augmentation"].argmax()) for i in range(len(online))}) > 2
 
 
-def test_window_sampler_is_a_resumable_permutation_stream():
-    s = WindowSampler(5, 3, seed=1)
-    a = [s.next_batch() for _ in range(4)]                   # 12 picks = 2.4 epochs
+def test_step_sampler_is_a_resumable_permutation_stream():
+    """The batch order is a function of the step: a sampler started at step k serves what an
+    uninterrupted one serves from step k on; ranks and micro-steps partition the global batch."""
+    order = permutation_order(5, seed=1)
+    s = StepBatchSampler(5, order, 3, total_steps=4, seed=1)
+    a = list(s)                                              # 12 picks = 2.4 epochs
     idx = [i for b in a for i, _ in b]
     assert sorted(idx[:5]) == list(range(5)) and sorted(idx[5:10]) == list(range(5))
     assert [e for b in a for _, e in b] == [0] * 5 + [1] * 5 + [2] * 2
-    s2 = WindowSampler(5, 3, seed=1)
-    s2.next_batch()
-    st = s2.state_dict()
-    s3 = WindowSampler(5, 3, seed=1)
-    s3.load_state_dict(st)
-    assert [s3.next_batch() for _ in range(3)] == a[1:]
+    assert list(StepBatchSampler(5, order, 3, start_step=1, total_steps=4, seed=1)) == a[1:]
     assert s.steps_per_epoch == 2
+    two = StepBatchSampler(6, permutation_order(6, 0), 4, world_size=2, rank=1, accumulate=2, total_steps=1)
+    one = list(StepBatchSampler(6, permutation_order(6, 0), 4, total_steps=1))[0]
+    ranks = [list(StepBatchSampler(6, permutation_order(6, 0), 4, world_size=2, rank=r, accumulate=2,
+                                   total_steps=1)) for r in (0, 1)]
+    assert ranks[0][0] + ranks[1][0] + ranks[0][1] + ranks[1][1] == one and list(two) == ranks[1]
+    with pytest.raises(ValueError, match="not divisible"):
+        StepBatchSampler(6, order, 3, world_size=2)
+    with pytest.raises(ValueError, match="batch size"):
+        StepBatchSampler(5, order, 4, seed=1).check_resume(s.state_dict())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -326,19 +334,19 @@ def test_a_tiny_training_run_lowers_the_loss(tiny_run):
 
 def test_checkpoint_round_trip_embeds_the_vaegan(tiny_run, vaegan_ckpt, synth_store):
     ck = Path(tiny_run["checkpoint"])
-    meta = R.read_checkpoint_config(ck)
+    meta = CK.read_checkpoint_config(ck)
     assert meta["model"] == "lopr" and meta["config"]["vaegan"]["latent_channels"] == 16
-    model = R.load_checkpoint(ck)                      # nothing else needed
+    model = CK.load_checkpoint(ck)                      # nothing else needed
     assert isinstance(model, LOPR) and not model.training and model.vaegan.discriminator is None
-    vae = R.load_checkpoint(vaegan_ckpt)
+    vae = CK.load_checkpoint(vaegan_ckpt)
     for k, v in vae.encoder.state_dict().items():
         assert torch.equal(model.vaegan.encoder.state_dict()[k], v)
     for k, v in vae.decoder.state_dict().items():
         assert torch.equal(model.vaegan.decoder.state_dict()[k], v)
     assert not torch.equal(model.latent_scale, torch.ones(16))        # normalisation stored
-    st = R.load_training_state(ck)
-    assert st["kind"] == "lopr" and st["step"] == 60 and "optimizer" in st
-    again = R.load_checkpoint(R.save_checkpoint(model, ck.parent / "copy"))
+    st = CK.load_training_state(ck)
+    assert st["kind"] == "lopr" and st["step"] == 60 and "predictor" in st["optimizers"]
+    again = CK.load_checkpoint(CK.save_checkpoint(model, ck.parent / "copy"))
     obs = observed_frames(1)
     with torch.inference_mode():
         torch.testing.assert_close(model.predict(obs, 12, 2, generator=gen(0)),
@@ -352,7 +360,7 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(synth_store, latents, 
     assert b1["step"] == 3
     b2 = train_lopr(synth_store, latents, None, tmp_path / "b", TINY, steps=6, **over)
     assert b2["step"] == 6
-    ma, mb = R.load_checkpoint(a["checkpoint"]), R.load_checkpoint(b2["checkpoint"])
+    ma, mb = CK.load_checkpoint(a["checkpoint"]), CK.load_checkpoint(b2["checkpoint"])
     sa, sb = ma.state_dict(), mb.state_dict()
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
     rows = CSVLogger.read(tmp_path / "b" / "log.csv")
@@ -361,7 +369,7 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(synth_store, latents, 
     cfg = json.loads(TINY.read_text())
     cfg["model"]["d_model"] = 24
     bad.write_text(json.dumps(cfg))
-    from lopr_models.train import ConfigMismatch
+    from lopr_models.training import ConfigMismatch
     with pytest.raises(ConfigMismatch, match="d_model"):
         train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "b", bad, steps=7, **over)
 
@@ -369,8 +377,8 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(synth_store, latents, 
 def test_deterministic_variant_trains(synth_store, latents, vaegan_ckpt, tmp_path):
     s = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "det", TINY, model_config={"stochastic": False},
                    steps=3, progress=False, device="cpu")
-    model = R.load_checkpoint(s["checkpoint"])
-    assert R.read_checkpoint_config(s["checkpoint"])["model"] == "lopr_deterministic" and not model.is_stochastic
+    model = CK.load_checkpoint(s["checkpoint"])
+    assert CK.read_checkpoint_config(s["checkpoint"])["model"] == "lopr_deterministic" and not model.is_stochastic
     assert "kl" not in s["last"] and s["parameters"]["prior"] == 0
     # the tiny config squeezes tokens of 64 numbers into d_model 48: the run says so
     assert "tokens of 64 numbers are projected to d_model 48" in (tmp_path / "det" / "events.log").read_text()
@@ -420,14 +428,14 @@ def test_decoded_term_trains_through_the_frozen_decoder(tiny_run, synth_store, l
     f = tmp_path / "ft.json"
     f.write_text(json.dumps(cfg))
     ft0 = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "ft0", f, steps=0, **over)
-    a, b = R.load_checkpoint(base["checkpoint"]).state_dict(), R.load_checkpoint(ft0["checkpoint"]).state_dict()
+    a, b = CK.load_checkpoint(base["checkpoint"]).state_dict(), CK.load_checkpoint(ft0["checkpoint"]).state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)     # 0 steps: a copy
     ft = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "ft", f, steps=3, **over)
     rows = CSVLogger.read(tmp_path / "ft" / "log.csv")
     dec = [float(r["decoded"]) for r in rows]
     assert len(dec) == 3 and all(0 < d < 2 for d in dec)
     assert all(float(r["total"]) > float(r["recon"]) + 0.9 * d for r, d in zip(rows, dec))
-    m = R.load_checkpoint(ft["checkpoint"]).state_dict()
+    m = CK.load_checkpoint(ft["checkpoint"]).state_dict()
     assert all(torch.equal(m[k], a[k]) for k in a if k.startswith("vaegan."))    # frozen
     assert not torch.equal(m["out_head.weight"], a["out_head.weight"])
     cfg["model"]["d_model"] = 24
@@ -441,7 +449,7 @@ def test_decoded_term_trains_through_the_frozen_decoder(tiny_run, synth_store, l
 # ------------------------------------------------------------------------------------------------
 
 def test_lopr_eval_takes_a_checkpoint_dir(tiny_run, synth_store):
-    from lopr_models.evaluate import evaluate
+    from lopr_models.evaluation import evaluate
 
     res = evaluate(synth_store, None, [tiny_run["checkpoint"], "fixed_frame"], horizons=(15,), samples=2,
                    max_sequences=2, batch_size=2, speed_runs=1)
@@ -468,23 +476,23 @@ def test_predict_cli_writes_a_gif(tiny_run, synth_store, tmp_path):
     assert r.exit_code == 2 and "at most --horizon 10" in r.output
     r = runner.invoke(lopr_app, ["predict", "--checkpoint", tiny_run["run_dir"], "--data", str(synth_store),
                                  "--scene", "nope", "--out", str(out)])
-    assert r.exit_code == 2 and "not in the store" in r.output
+    assert r.exit_code == 2 and "scenes not in" in r.output and "synth-0000" in r.output
 
 
 def test_train_cli(synth_store, latents, vaegan_ckpt, tmp_path):
     runner = CliRunner()
     out = tmp_path / "run"
-    args = ["train-lopr", "--data", str(synth_store), "--latents", str(latents), "--vaegan", str(vaegan_ckpt),
+    args = ["train", "lopr", "--data", str(synth_store), "--latents", str(latents), "--vaegan", str(vaegan_ckpt),
             "--config", str(TINY), "--out", str(out), "--device", "cpu"]
     r = runner.invoke(lopr_app, args + ["--steps", "2"])
     assert r.exit_code == 0, r.output
     assert "step 2:" in r.output and "checkpoint:" in r.output
     r = runner.invoke(lopr_app, args + ["--steps", "3"])
     assert r.exit_code == 0 and "resumed from" in r.output, r.output
-    r = runner.invoke(lopr_app, ["train-lopr", "--data", str(synth_store), "--latents", str(latents),
+    r = runner.invoke(lopr_app, ["train", "lopr", "--data", str(synth_store), "--latents", str(latents),
                                  "--out", str(tmp_path / "fresh"), "--config", str(TINY)])
     assert r.exit_code == 2 and "--vaegan" in r.output
-    r = runner.invoke(lopr_app, ["train-lopr", "--data", str(tmp_path / "missing.zarr"), "--out", str(out)])
+    r = runner.invoke(lopr_app, ["train", "lopr", "--data", str(tmp_path / "missing.zarr"), "--out", str(out)])
     assert r.exit_code == 2 and "does not exist" in r.output
 
 
@@ -537,9 +545,9 @@ def run_recipe(work: Path, say=print) -> dict:
     from ogmkit.sources.base import SourceSpec
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
 
-    from lopr_models.encode import reconstruction_is
-    from lopr_models.evaluate import evaluate, paired_difference
-    from lopr_models.train import train_vaegan
+    from lopr_models.evaluation.reconstruction import reconstruction_is
+    from lopr_models.evaluation import evaluate, paired_difference
+    from lopr_models.training import train_vaegan
 
     work.mkdir(parents=True, exist_ok=True)
     times = {}

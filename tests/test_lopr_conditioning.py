@@ -13,14 +13,14 @@ import pytest
 import torch
 
 from conftest import tiny_vaegan_config
-from lopr_models import registry as R
+from lopr_models import checkpoint as CK, models as MZ, registry as R
 from lopr_models.data import OGMSequenceDataset
 from lopr_models.encode import encode_store
-from lopr_models.latents import LatentWindowDataset
+from lopr_models.data.latents import LatentWindowDataset
 from lopr_models.models.conditioning import ConditioningConfig
 from lopr_models.models.lopr import CONDITIONED_VARIANTS, LOPR, LOPRConfig
-from lopr_models.train import seed_everything
-from lopr_models.train_lopr import load_lopr_config, train_lopr
+from lopr_models.training.rng import seed_everything
+from lopr_models.training.lopr import load_lopr_config, train_lopr
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "lopr_tiny.json"
@@ -50,7 +50,7 @@ def make_model(seed: int = 0, **kw) -> LOPR:
     """A tiny conditioned model with random output heads and conditioning projections, so that the
     roll-outs move and depend on the conditioning."""
     torch.manual_seed(seed)
-    model = R.create_model("lopr", config=tiny_config(**kw))
+    model = MZ.create_model("lopr", config=tiny_config(**kw))
     with torch.no_grad():
         model.out_head.weight.normal_(0, 0.05)
         model.out_head.bias.normal_(0, 0.05)
@@ -121,8 +121,8 @@ def test_config_nesting_validation_and_registry(tmp_path):
     # registered variants: every combination, paper size by default, other sizes by override
     assert set(CONDITIONED_VARIANTS) == {"lopr_map", "lopr_traj", "lopr_cam", "lopr_map_traj", "lopr_map_cam",
                                          "lopr_traj_cam", "lopr_map_traj_cam"}
-    assert set(CONDITIONED_VARIANTS) <= set(R.list_models("lopr_*"))
-    e = R.get_model_entry("lopr_traj_cam")
+    assert set(CONDITIONED_VARIANTS) <= set(MZ.list_models("lopr_*"))
+    e = MZ.get_model_entry("lopr_traj_cam")
     paper = e.make_config()
     assert paper.conditioning.modalities == ("trajectory", "cameras") and paper.conditioning.d_model == 264
     small = e.make_config(d_model=48, n_heads=6)
@@ -253,8 +253,8 @@ def test_checkpoint_round_trip_rebuilds_the_conditioned_model(tmp_path):
     with torch.no_grad():                                # make the backbone weights non-default
         for p in model.conditioning.camera.backbone.parameters():
             p.add_(0.01)
-    ck = R.save_checkpoint(model, tmp_path / "ckpt")
-    again = R.load_checkpoint(ck)
+    ck = CK.save_checkpoint(model, tmp_path / "ckpt")
+    again = CK.load_checkpoint(ck)
     assert again.config == model.config and again.config.conditioning.use_cameras
     sa, sb = model.state_dict(), again.state_dict()
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -271,7 +271,7 @@ def test_checkpoint_round_trip_rebuilds_the_conditioned_model(tmp_path):
     torch.save(vit.state_dict(), tmp_path / "tiny_dinov2.pth")
     assert again.load_camera_weights(tmp_path / "tiny_dinov2.pth") and bool(again.camera_pretrained)
     assert torch.equal(again.conditioning.camera.backbone.patch_embed.proj.weight, vit.patch_embed.proj.weight)
-    third = R.load_checkpoint(R.save_checkpoint(again, tmp_path / "ckpt2"))
+    third = CK.load_checkpoint(CK.save_checkpoint(again, tmp_path / "ckpt2"))
     assert bool(third.camera_pretrained)
     assert not make_model(cam=False).load_camera_weights(tmp_path / "tiny_dinov2.pth")
 
@@ -313,12 +313,12 @@ def test_tiny_conditioned_training_runs_and_resumes_exactly(synth_store, latents
     assert b1["step"] == 2
     b2 = train_lopr(synth_store, latents, None, tmp_path / "b", cfg, steps=3, **over)
     assert b2["step"] == 3
-    ma, mb = R.load_checkpoint(a["checkpoint"]), R.load_checkpoint(b2["checkpoint"])
+    ma, mb = CK.load_checkpoint(a["checkpoint"]), CK.load_checkpoint(b2["checkpoint"])
     assert ma.config.conditioning is not None and ma.config.conditioning.use_cameras
     sa, sb = ma.state_dict(), mb.state_dict()
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
     seed_everything(0)                                   # the trainer's initialisation
-    fresh = R.create_model("lopr", config=ma.config)
+    fresh = MZ.create_model("lopr", config=ma.config)
     fb, tb = fresh.conditioning.camera.backbone.state_dict(), ma.conditioning.camera.backbone.state_dict()
     assert all(torch.equal(fb[k], tb[k]) for k in fb)     # same init; the frozen backbone is unchanged
     assert not torch.equal(ma.conditioning.map.proj.weight, fresh.conditioning.map.proj.weight)   # trained
@@ -342,21 +342,21 @@ def test_two_stage_camera_training(synth_store, latents, vaegan_ckpt, tmp_path):
     cfg2 = tmp_path / "stage2.json"
     cfg2.write_text(json.dumps(d))
     sto = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "sto", cfg2, steps=2, **over)
-    md, ms = R.load_checkpoint(det["checkpoint"]), R.load_checkpoint(sto["checkpoint"])
+    md, ms = CK.load_checkpoint(det["checkpoint"]), CK.load_checkpoint(sto["checkpoint"])
     assert ms.is_stochastic and not md.is_stochastic
     a, b = md.conditioning.state_dict(), ms.conditioning.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)   # copied, then frozen
     assert "initialised from" in (tmp_path / "sto" / "events.log").read_text()
     # a model without the same encoder is refused, naming the source
-    other = R.create_model("lopr", config=tiny_config(cond={"map_grid": 1}))
+    other = MZ.create_model("lopr", config=tiny_config(cond={"map_grid": 1}))
     with pytest.raises(ValueError, match="does not match"):
-        other.load_conditioning_weights(det["checkpoint"])
+        other.load_conditioning_weights(CK.load_checkpoint(det["checkpoint"]))
     with pytest.raises(ValueError, match="no conditioning"):
         LOPR(dataclasses.replace(tiny_config(), conditioning=None)).load_conditioning_weights(md)
 
 
 def test_lopr_eval_passes_the_conditioning(synth_store):
-    from lopr_models.evaluate import evaluate
+    from lopr_models.evaluation import evaluate
 
     model = make_model()
     seen = []
@@ -431,7 +431,7 @@ def ablation_prepare(work: Path, say=print, quick: bool = False, vaegan: str | N
     from ogmkit.sources.base import SourceSpec
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
 
-    from lopr_models.train import train_vaegan
+    from lopr_models.training import train_vaegan
 
     work.mkdir(parents=True, exist_ok=True)
     times: dict = {}
@@ -496,12 +496,11 @@ def ablation_evaluate(work: Path, labels, quick: bool = False, fixed_frame: bool
     in ``work``) and the fixed frame on the val windows. The windows depend only on the store, so
     evaluations of disjoint rows (e.g. in parallel processes) can be merged. Returns label ->
     ``ModelResult``."""
-    from lopr_models.evaluate import evaluate
-    from lopr_models.train import RunDir
+    from lopr_models.evaluation import evaluate
 
     labels = list(labels)
     baseline = ["fixed_frame"] if fixed_frame else []
-    models = [(lab, R.load_checkpoint(RunDir.resolve_checkpoint(_row_dir(work, lab)))) for lab in labels]
+    models = [(lab, CK.load_checkpoint(_row_dir(work, lab))) for lab in labels]
     res = evaluate(work / "data.zarr", "val", models + baseline,
                    horizons=(15, 30), samples=2 if quick else 10, max_sequences=4 if quick else 20,
                    batch_size=4, speed_runs=1)
@@ -512,7 +511,7 @@ def ablation_table(results: dict, times: dict | None = None) -> dict:
     """The figures of the table from label -> ``ModelResult``: IS mean and standard error per
     horizon, and each row's paired difference to the unconditioned ``lopr`` row and to the fixed
     frame (``paired_difference``: window by window, negative = better)."""
-    from lopr_models.evaluate import paired_difference
+    from lopr_models.evaluation import paired_difference
 
     out: dict = {"windows": {h: next(iter(results.values())).horizons[h].n_sequences for h in (15, 30)}}
     for h in (15, 30):

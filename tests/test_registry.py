@@ -10,8 +10,9 @@ import pytest
 import torch
 from torch import nn
 
-from lopr_models import registry as R
-from lopr_models.models import FixedFrame, FixedFrameConfig, Predictor
+from lopr_models import checkpoint as CK, models as MZ, registry as R
+from lopr_models.models import Predictor
+from lopr_models.models.fixed_frame import FixedFrame, FixedFrameConfig
 
 
 # ------------------------------------------------------------------------------------------------
@@ -75,32 +76,32 @@ def _observed(b=2, t=3, h=12, w=10, seed=0):
 # ------------------------------------------------------------------------------------------------
 
 def test_fixed_frame_is_registered():
-    assert "fixed_frame" in R.list_models()
-    assert R.list_models("fixed_*") == ["fixed_frame"]
-    m = R.create_model("fixed_frame")
+    assert "fixed_frame" in MZ.list_models()
+    assert MZ.list_models("fixed_*") == ["fixed_frame"]
+    m = MZ.create_model("fixed_frame")
     assert isinstance(m, FixedFrame) and m.config == FixedFrameConfig() and m.registry_name == "fixed_frame"
-    assert R.get_model_entry("fixed_frame").config_cls is FixedFrameConfig
+    assert MZ.get_model_entry("fixed_frame").config_cls is FixedFrameConfig
 
 
 def test_unknown_model_lists_available(dummy):
     with pytest.raises(KeyError) as e:
-        R.create_model("no_such_model")
+        MZ.create_model("no_such_model")
     msg = str(e.value)
     assert "no_such_model" in msg and "fixed_frame" in msg and "test_dummy" in msg
     assert isinstance(e.value, R.UnknownModelError)
 
 
 def test_config_overrides_and_variants(dummy):
-    m = R.create_model("test_dummy", channels=8, kernel=(5, 3))
+    m = MZ.create_model("test_dummy", channels=8, kernel=(5, 3))
     assert m.config == DummyConfig(channels=8, kernel=(5, 3)) and m.conv.out_channels == 8
-    assert R.create_model("test_dummy_wide").config.channels == 16          # variant default
-    assert R.create_model("test_dummy_wide", channels=2).config.channels == 2  # override wins
-    m = R.create_model("test_dummy", config=DummyConfig(channels=3), kernel=(1, 1))
+    assert MZ.create_model("test_dummy_wide").config.channels == 16          # variant default
+    assert MZ.create_model("test_dummy_wide", channels=2).config.channels == 2  # override wins
+    m = MZ.create_model("test_dummy", config=DummyConfig(channels=3), kernel=(1, 1))
     assert m.config == DummyConfig(channels=3, kernel=(1, 1))
     with pytest.raises(TypeError, match="unknown config field.*'hidden'"):
-        R.create_model("test_dummy", hidden=3)
+        MZ.create_model("test_dummy", hidden=3)
     with pytest.raises(TypeError, match="takes a DummyConfig"):
-        R.create_model("test_dummy", config=FixedFrameConfig())
+        MZ.create_model("test_dummy", config=FixedFrameConfig())
     with pytest.raises(Exception):  # frozen
         m.config.channels = 5
 
@@ -118,7 +119,7 @@ def test_register_rejects_bad_configs_and_name_clashes():
         R.register_model("fixed_frame", config=DummyConfig)(DummyModel)
     with pytest.raises(TypeError, match="Module"):
         R.register_model("test_func", config=DummyConfig)(lambda c: c)
-    assert "test_mutable" not in R.list_models()
+    assert "test_mutable" not in MZ.list_models()
     with pytest.raises(TypeError, match="frozen"):
         FixedFrame(Mutable())
 
@@ -128,7 +129,7 @@ def test_register_rejects_bad_configs_and_name_clashes():
 # ------------------------------------------------------------------------------------------------
 
 def test_fixed_frame_predict():
-    m = R.create_model("fixed_frame")
+    m = MZ.create_model("fixed_frame")
     obs = _observed()
     out = m.predict(obs, horizon=5, num_samples=3)
     assert out.shape == (2, 3, 5, 12, 10) and out.dtype == obs.dtype
@@ -161,7 +162,7 @@ def test_predict_validates_horizon_and_samples():
 
 
 def test_stochastic_dummy_uses_generator(dummy):
-    m = R.create_model("test_dummy")
+    m = MZ.create_model("test_dummy")
     obs = _observed()
     a = m.predict(obs, 4, 3, generator=torch.Generator().manual_seed(1))
     b = m.predict(obs, 4, 3, generator=torch.Generator().manual_seed(1))
@@ -176,27 +177,27 @@ def test_stochastic_dummy_uses_generator(dummy):
 # ------------------------------------------------------------------------------------------------
 
 def test_fixed_frame_checkpoint_round_trip(tmp_path):
-    m = R.create_model("fixed_frame")
-    d = R.save_checkpoint(m, tmp_path / "ff")
+    m = MZ.create_model("fixed_frame")
+    d = CK.save_checkpoint(m, tmp_path / "ff")
     assert sorted(p.name for p in d.iterdir()) == ["config.json", "model.safetensors"]
     meta = json.loads((d / "config.json").read_text())
     assert meta["model"] == "fixed_frame" and meta["config"] == {}
-    assert meta["format"] == R.FORMAT and meta["format_version"] == R.FORMAT_VERSION
-    m2 = R.load_checkpoint(d)
+    assert meta["format"] == CK.FORMAT and meta["format_version"] == CK.FORMAT_VERSION
+    m2 = CK.load_checkpoint(d)
     assert isinstance(m2, FixedFrame) and m2.config == m.config and not m2.training
     obs = _observed()
     assert torch.equal(m2.predict(obs, 3, 2), m.predict(obs, 3, 2))
-    assert R.load_training_state(d) is None
+    assert CK.load_training_state(d) is None
 
 
 def test_dummy_checkpoint_round_trip(tmp_path, dummy):
     torch.manual_seed(0)
     cfg = dict(channels=6, kernel=(3, 5), noise=_Inner(scale=0.05, tags=("x",)), name="run-1")
-    m = R.create_model("test_dummy", **cfg)
+    m = MZ.create_model("test_dummy", **cfg)
     with torch.no_grad():
         m.offset.fill_(-0.5)  # buffers travel too
-    d = R.save_checkpoint(m, tmp_path / "ckpt")
-    m2 = R.load_checkpoint(d)
+    d = CK.save_checkpoint(m, tmp_path / "ckpt")
+    m2 = CK.load_checkpoint(d)
     assert type(m2) is DummyModel and m2.registry_name == "test_dummy"
     assert m2.config == m.config and isinstance(m2.config.kernel, tuple)
     assert isinstance(m2.config.noise, _Inner) and m2.config.noise.tags == ("x",)
@@ -207,33 +208,33 @@ def test_dummy_checkpoint_round_trip(tmp_path, dummy):
     out2 = m2.predict(obs, 3, 2, generator=torch.Generator().manual_seed(9))
     assert torch.equal(out, out2)
     # a variant name is kept, so the variant's defaults need not be re-applied on load
-    w = R.create_model("test_dummy_wide")
-    assert R.load_checkpoint(R.save_checkpoint(w, tmp_path / "wide")).config.channels == 16
+    w = MZ.create_model("test_dummy_wide")
+    assert CK.load_checkpoint(CK.save_checkpoint(w, tmp_path / "wide")).config.channels == 16
 
 
 def test_training_state_round_trip_weights_only(tmp_path, dummy):
-    m = R.create_model("test_dummy")
+    m = MZ.create_model("test_dummy")
     opt = torch.optim.Adam(m.parameters(), lr=1e-3)
     loss = m.predict(_observed(), 2).mean()
     loss.backward()
     opt.step()
     state = {"step": 12, "epoch": 1, "lr": 1e-3, "optimizer": opt.state_dict(),
              "rng": torch.get_rng_state(), "history": [0.5, 0.25], "note": "ok", "best": None}
-    d = R.save_checkpoint(m, tmp_path / "c", training_state=state)
+    d = CK.save_checkpoint(m, tmp_path / "c", training_state=state)
     assert (d / "training_state.pt").is_file()
-    back = R.load_training_state(d)
+    back = CK.load_training_state(d)
     assert back["step"] == 12 and back["history"] == [0.5, 0.25] and back["best"] is None
     assert torch.equal(back["rng"], state["rng"])
-    opt2 = torch.optim.Adam(R.load_checkpoint(d).parameters(), lr=1e-3)
+    opt2 = torch.optim.Adam(CK.load_checkpoint(d).parameters(), lr=1e-3)
     opt2.load_state_dict(back["optimizer"])  # a real optimizer state comes back usable
     # saving again without a training state removes the stale file
-    R.save_checkpoint(m, d)
-    assert R.load_training_state(d) is None and not (d / "training_state.pt").exists()
+    CK.save_checkpoint(m, d)
+    assert CK.load_training_state(d) is None and not (d / "training_state.pt").exists()
     # objects that weights_only loading would refuse are refused when saving
     with pytest.raises(TypeError, match="numpy"):
-        R.save_checkpoint(m, tmp_path / "np", training_state={"x": np.zeros(3)})
+        CK.save_checkpoint(m, tmp_path / "np", training_state={"x": np.zeros(3)})
     with pytest.raises(TypeError, match="must be a dict"):
-        R.save_checkpoint(m, tmp_path / "list", training_state=[1, 2])
+        CK.save_checkpoint(m, tmp_path / "list", training_state=[1, 2])
 
 
 class _Evil:
@@ -242,53 +243,54 @@ class _Evil:
 
 
 def test_loading_never_unpickles_arbitrary_objects(tmp_path, dummy):
-    d = R.save_checkpoint(R.create_model("test_dummy"), tmp_path / "c")
+    d = CK.save_checkpoint(MZ.create_model("test_dummy"), tmp_path / "c")
     torch.save({"x": _Evil()}, d / "training_state.pt")  # tampered
     with pytest.raises(pickle.UnpicklingError):
-        R.load_training_state(d)
+        CK.load_training_state(d)
 
 
-def test_torch_weights_fallback_without_safetensors(tmp_path, dummy, monkeypatch):
-    monkeypatch.setattr(R, "_have_safetensors", lambda: False)
-    m = R.create_model("test_dummy", channels=2)
-    d = R.save_checkpoint(m, tmp_path / "pt")
-    assert (d / "model.pt").is_file() and not (d / "model.safetensors").exists()
-    m2 = R.load_checkpoint(d)
+def test_legacy_torch_weights_checkpoint_still_loads(tmp_path, dummy):
+    """Checkpoints written when safetensors was optional hold ``model.pt`` (a weights_only state dict)."""
+    m = MZ.create_model("test_dummy", channels=2)
+    d = CK.save_checkpoint(m, tmp_path / "pt")
+    (d / "model.safetensors").unlink()
+    torch.save(m.state_dict(), d / "model.pt")
+    meta = json.loads((d / "config.json").read_text())
+    (d / "config.json").write_text(json.dumps({**meta, "weights": "model.pt"}))
+    m2 = CK.load_checkpoint(d)
     assert all(torch.equal(a, b) for a, b in zip(m.state_dict().values(), m2.state_dict().values()))
-    # and a parameterless model
-    R.load_checkpoint(R.save_checkpoint(R.create_model("fixed_frame"), tmp_path / "ff"))
 
 
 def test_checkpoint_errors(tmp_path, dummy):
     with pytest.raises(FileNotFoundError):
-        R.load_checkpoint(tmp_path / "missing")
-    d = R.save_checkpoint(R.create_model("test_dummy"), tmp_path / "c")
+        CK.load_checkpoint(tmp_path / "missing")
+    d = CK.save_checkpoint(MZ.create_model("test_dummy"), tmp_path / "c")
     meta = json.loads((d / "config.json").read_text())
     # a config saved before a field existed loads with that field's default
     del meta["config"]["name"]
     (d / "config.json").write_text(json.dumps(meta))
-    assert R.load_checkpoint(d).config.name is None
-    meta["format_version"] = R.FORMAT_VERSION + 1
+    assert CK.load_checkpoint(d).config.name is None
+    meta["format_version"] = CK.FORMAT_VERSION + 1
     (d / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="format version"):
-        R.load_checkpoint(d)
-    meta["format_version"] = R.FORMAT_VERSION
+        CK.load_checkpoint(d)
+    meta["format_version"] = CK.FORMAT_VERSION
     meta["model"] = "gone_model"
     (d / "config.json").write_text(json.dumps(meta))
     with pytest.raises(KeyError, match="available models"):
-        R.load_checkpoint(d)
+        CK.load_checkpoint(d)
     meta["model"] = "test_dummy"
     meta["config"]["bogus"] = 1
     (d / "config.json").write_text(json.dumps(meta))
     with pytest.raises(TypeError, match="bogus"):
-        R.load_checkpoint(d)
+        CK.load_checkpoint(d)
     # weights that do not fit the config are refused (strict loading)
-    R.save_checkpoint(R.create_model("test_dummy", channels=2), tmp_path / "small")
+    CK.save_checkpoint(MZ.create_model("test_dummy", channels=2), tmp_path / "small")
     meta = json.loads((tmp_path / "small" / "config.json").read_text())
     meta["config"]["channels"] = 3
     (tmp_path / "small" / "config.json").write_text(json.dumps(meta))
     with pytest.raises(RuntimeError):
-        R.load_checkpoint(tmp_path / "small")
+        CK.load_checkpoint(tmp_path / "small")
     # an unregistered model class cannot be saved
     with pytest.raises(ValueError, match="not a registered"):
-        R.save_checkpoint(nn.Linear(2, 2), tmp_path / "lin")
+        CK.save_checkpoint(nn.Linear(2, 2), tmp_path / "lin")

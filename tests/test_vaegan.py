@@ -13,14 +13,23 @@ import torch
 import typer
 from typer.testing import CliRunner
 
-from lopr_models import registry as R
-from lopr_models.cli_train import encode, train_app
-from lopr_models.encode import encode_store, open_latents, reconstruction_is
-from lopr_models.frames import FrameDataset, FrameSampler, augment_frames
+from lopr_models import checkpoint as CK, models as MZ, registry as R
+from lopr_models.cli import app as lopr_app
+from lopr_models.data.latent_store import open_latents
+from lopr_models.encode import encode_store
+from lopr_models.evaluation.reconstruction import reconstruction_is
+from lopr_models.data.frames import FrameDataset, augment_frames, frame_order
+from lopr_models.data.samplers import StepBatchSampler
 from lopr_models.models.vaegan import VARIANTS, VAEGAN, VAEGANConfig, VAEGANLossConfig
 from lopr_models.objectives.vaegan import LPIPS, kl_per_pixel, load_lpips, resolve_perceptual
-from lopr_models.train import (CSVLogger, RunDir, VAEGANTrainer, capture_rng_state, load_vaegan_config,
-                               restore_rng_state, train_vaegan)
+from lopr_models.training import RunDir, Trainer, VAEGANTask, load_vaegan_config, train_vaegan
+from lopr_models.training.logs import CSVLogger
+from lopr_models.training.rng import capture_rng_state, restore_rng_state
+
+
+def VAEGANTrainer(model, train_cfg, lpips=None):
+    """One optimisation step at a time on batches the test gives (the engine without a run directory)."""
+    return Trainer(None, model.device).attach(VAEGANTask(model, train_cfg, lpips=lpips))
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "vaegan_tiny.json"
@@ -69,7 +78,7 @@ def _same(a: dict, b: dict) -> bool:
 
 def test_default_config_encodes_128_to_64x4x4():
     torch.manual_seed(0)
-    model = R.create_model("vaegan")
+    model = MZ.create_model("vaegan")
     assert isinstance(model, VAEGAN) and model.latent_shape == (64, 4, 4)
     x = torch.rand(2, 1, 128, 128)
     with torch.no_grad():
@@ -83,7 +92,7 @@ def test_default_config_encodes_128_to_64x4x4():
 
 
 def test_tiny_config_shapes_and_discriminator():
-    model = R.create_model("vaegan", config=tiny())
+    model = MZ.create_model("vaegan", config=tiny())
     x = torch.rand(3, 128, 128)                      # (B, H, W) is accepted too
     out = model(x, sample=True, generator=torch.Generator().manual_seed(0))
     assert out["mu"].shape == out["z"].shape == (3, 16, 4, 4)
@@ -95,7 +104,7 @@ def test_tiny_config_shapes_and_discriminator():
     with pytest.raises(ValueError, match=r"\(B, 1, 128, 128\)"):
         model.encode(torch.rand(2, 1, 64, 64))
     # Configurable latent: 8 x 16 x 16 with three downsamplings.
-    m = R.create_model("vaegan", config=dataclasses.replace(tiny(), channel_mult=(1, 2, 4), latent_size=16,
+    m = MZ.create_model("vaegan", config=dataclasses.replace(tiny(), channel_mult=(1, 2, 4), latent_size=16,
                                                             latent_channels=8))
     assert m.encode(x)[0].shape == (3, 8, 16, 16)
 
@@ -129,10 +138,10 @@ def test_variant_trains_on_a_fixed_batch(variant, frames):
     use_kl, use_adv = VARIANTS[variant]
     torch.manual_seed(0)
     cfg = tiny(use_kl=use_kl, use_adversarial=use_adv, r1_every=4)
-    model = R.create_model("vaegan", config=cfg)
+    model = MZ.create_model("vaegan", config=cfg)
     trainer = VAEGANTrainer(model, tiny_train(seed=0))
     d0 = _state(model.discriminator)
-    logs = [trainer.step(frames, i) for i in range(30)]
+    logs = [trainer.step_batch(frames, i) for i in range(30)]
     assert all(np.isfinite(v) for row in logs for v in row.values())
     first, last = np.mean([r["recon"] for r in logs[:3]]), np.mean([r["recon"] for r in logs[-3:]])
     assert last < 0.7 * first, (variant, first, last)
@@ -146,19 +155,19 @@ def test_variant_trains_on_a_fixed_batch(variant, frames):
     if use_adv:
         assert not _same(d0, _state(model.discriminator))
     else:
-        assert trainer.opt_d is None and _same(d0, _state(model.discriminator))
+        assert "discriminator" not in trainer.optimizers and _same(d0, _state(model.discriminator))
         assert all(p.grad is None for p in model.discriminator.parameters())
 
 
 def test_adversarial_warmup_and_hinge(frames):
     torch.manual_seed(0)
-    model = R.create_model("vaegan", config=tiny(adv_start=3, adv_loss="hinge", perceptual="none"))
+    model = MZ.create_model("vaegan", config=tiny(adv_start=3, adv_loss="hinge", perceptual="none"))
     trainer = VAEGANTrainer(model, tiny_train())
     d0 = _state(model.discriminator)
     for i in range(3):
-        assert "d_loss" not in trainer.step(frames, i)
+        assert "d_loss" not in trainer.step_batch(frames, i)
     assert _same(d0, _state(model.discriminator))
-    r = trainer.step(frames, 3)
+    r = trainer.step_batch(frames, 3)
     assert "perceptual" not in r and r["recon"] == r["mse"] and np.isfinite(r["d_loss"])
     assert not _same(d0, _state(model.discriminator))
 
@@ -210,8 +219,8 @@ def test_lpips_path_loads_a_user_state_dict(tmp_path, frames, synth_store):
     with pytest.raises(FileNotFoundError):
         resolve_perceptual(VAEGANLossConfig(perceptual="lpips"))
     # One training step with the LPIPS term.
-    model = R.create_model("vaegan", config=tiny(perceptual="lpips", lpips_weights=str(f), use_adversarial=False))
-    r = VAEGANTrainer(model, tiny_train(), lpips=loaded).step(frames[:2], 0)
+    model = MZ.create_model("vaegan", config=tiny(perceptual="lpips", lpips_weights=str(f), use_adversarial=False))
+    r = VAEGANTrainer(model, tiny_train(), lpips=loaded).step_batch(frames[:2], 0)
     assert np.isfinite(r["perceptual"]) and r["recon"] == pytest.approx(0.5 * (r["perceptual"] + r["mse"]))
     # Through the training loop: the choice and the (absolute) weight path land in the checkpoint.
     cfg = tmp_path / "lp.json"
@@ -219,7 +228,7 @@ def test_lpips_path_loads_a_user_state_dict(tmp_path, frames, synth_store):
                                "train": {"batch_size": 2, "image_every": 0}}))
     s = train_vaegan(synth_store, tmp_path / "run", cfg, device="cpu", steps=1, progress=False,
                      lpips_weights=str(f))
-    loss = R.read_checkpoint_config(s["checkpoint"])["config"]["loss"]
+    loss = CK.read_checkpoint_config(s["checkpoint"])["config"]["loss"]
     assert s["perceptual"] == loss["perceptual"] == "lpips" and loss["lpips_weights"] == str(f.resolve())
     assert "LPIPS with weights" in (tmp_path / "run" / "events.log").read_text()
 
@@ -228,27 +237,25 @@ def test_lpips_path_loads_a_user_state_dict(tmp_path, frames, synth_store):
 # Frames, RNG and logging helpers
 # ------------------------------------------------------------------------------------------------
 
-def test_frame_sampler_is_chunk_grouped_and_resumable(synth_store):
+def test_frame_order_is_chunk_grouped_and_resumable(synth_store):
     ds = FrameDataset(synth_store)
     assert len(ds) == 120 and [s[1] for s in ds.scenes] == ["synth-0000", "synth-0001"]
-    s = FrameSampler(ds, batch_size=7, seed=3, group_chunks=2)
-    order = s.epoch_order(0)
-    assert sorted(order.tolist()) == list(range(120))
-    assert not np.array_equal(order, s.epoch_order(1))
-    keys = ds.chunk_key(order)
+    order = frame_order(ds, seed=3, group_chunks=2)
+    o = order(0)
+    assert sorted(o.tolist()) == list(range(120)) and np.array_equal(o, frame_order(ds, 3, 2)(0))
+    assert not np.array_equal(o, order(1))
+    keys = ds.chunk_key(o)
     assert len(set(keys[:len(keys) // 2])) <= 2 * 2  # the first group(s) come from <= group_chunks chunks each
-    batches = [s.next_indices() for _ in range(40)]   # runs across epochs
-    s2 = FrameSampler(ds, batch_size=7, seed=3, group_chunks=2)
-    for _ in range(25):
-        s2.next_indices()
-    s3 = FrameSampler(ds, batch_size=7, seed=3, group_chunks=2)
-    s3.load_state_dict(s2.state_dict())
-    assert all(np.array_equal(b, s3.next_indices()) for b in batches[25:])
+    s = StepBatchSampler(len(ds), order, 7, total_steps=40, seed=3)
+    batches = [[i for i, _ in b] for b in s]          # runs across epochs
+    assert [i for b in batches[:18] for i in b][:120] == o.tolist()
+    assert [[i for i, _ in b] for b in StepBatchSampler(len(ds), order, 7, start_step=25, total_steps=40)] == \
+        batches[25:]
     with pytest.raises(ValueError, match="seed"):
-        FrameSampler(ds, 7, seed=4).load_state_dict(s2.state_dict())
+        StepBatchSampler(len(ds), frame_order(ds, 4, 2), 7, seed=4).check_resume(s.state_dict())
     from ogmkit.store import SceneReader, open_store
-    store, scene, t = ds.locate(int(order[0]))
-    np.testing.assert_array_equal(ds.read(order[:1])[0], SceneReader(open_store(store), scene).ogm(slice(t, t + 1))[0])
+    store, scene, t = ds.locate(int(o[0]))
+    np.testing.assert_array_equal(ds.read(o[:1])[0], SceneReader(open_store(store), scene).ogm(slice(t, t + 1))[0])
 
 
 def test_augment_frames_conventions():
@@ -269,7 +276,7 @@ def test_rng_capture_restore_and_csv_truncation(tmp_path):
     import random
     g = torch.Generator().manual_seed(5)
     st = capture_rng_state({"g": g})
-    R._check_weights_only_safe(st, "rng")             # storable in a training state
+    CK._check_weights_only_safe(st, "rng")             # storable in a training state
     a = (torch.rand(3), np.random.rand(2), random.random(), torch.rand(2, generator=g))
     restore_rng_state(st, {"g": g})
     b = (torch.rand(3), np.random.rand(2), random.random(), torch.rand(2, generator=g))
@@ -307,17 +314,17 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(synth_store, tmp_path)
     assert b1["step"] == n
     b2 = train_vaegan(synth_store, tmp_path / "b", None, device="cpu", steps=2 * n, progress=False)
     assert b2["step"] == 2 * n and a["step"] == 2 * n
-    ma, mb = R.load_checkpoint(a["checkpoint"]), R.load_checkpoint(b2["checkpoint"])
+    ma, mb = CK.load_checkpoint(a["checkpoint"]), CK.load_checkpoint(b2["checkpoint"])
     assert _same(_state(ma), _state(mb))               # bitwise, discriminator included
-    sa, sb = R.load_training_state(a["checkpoint"]), R.load_training_state(b2["checkpoint"])
+    sa, sb = CK.load_training_state(a["checkpoint"]), CK.load_training_state(b2["checkpoint"])
     assert sa["data"]["sampler"] == sb["data"]["sampler"]
-    assert all(torch.equal(sa["rng"]["generators"][k], sb["rng"]["generators"][k]) for k in ("noise", "augment"))
+    assert all(torch.equal(sa["rng"][0]["generators"][k], sb["rng"][0]["generators"][k]) for k in ("noise", "augment"))
     la, lb = CSVLogger.read(Path(a["run_dir"]) / "log.csv"), CSVLogger.read(Path(b2["run_dir"]) / "log.csv")
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "sec"} for r in rows]  # noqa: E731
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("sec", "data_s")} for r in rows]  # noqa: E731
     assert strip(la) == strip(lb) and len(la) == 2 * n
     assert (Path(a["run_dir"]) / "images" / "step_00000002.png").is_file()
     # The checkpoint says which perceptual term and variant were used.
-    meta = R.read_checkpoint_config(a["checkpoint"])
+    meta = CK.read_checkpoint_config(a["checkpoint"])
     assert meta["model"] == "vaegan" and meta["config"]["loss"]["perceptual"] == "feature_matching"
     assert json.loads((Path(a["run_dir"]) / "run.json").read_text())["variant"] == "recon_kl_adv"
     assert "feature matching" in (Path(a["run_dir"]) / "events.log").read_text()
@@ -338,14 +345,14 @@ def tiny_run(synth_store, tmp_path_factory) -> dict:
 
 def test_checkpoint_round_trip(tiny_run, frames):
     ck = Path(tiny_run["checkpoint"])
-    assert RunDir.resolve_checkpoint(tiny_run["run_dir"]) == ck
-    model = R.load_checkpoint(ck)
+    assert CK.resolve_checkpoint(tiny_run["run_dir"]) == ck
+    model = CK.load_checkpoint(ck)
     assert isinstance(model, VAEGAN) and not model.training
     assert model.config.loss.perceptual == "feature_matching" and model.config.latent_shape == (16, 4, 4)
-    st = R.load_training_state(ck)
-    assert st["kind"] == "vaegan" and st["step"] == 4 and st["optimizer_d"] is not None
-    again = R.save_checkpoint(model, ck.parent / "copy")
-    m2 = R.load_checkpoint(again)
+    st = CK.load_training_state(ck)
+    assert st["kind"] == "vaegan" and st["step"] == 4 and st["optimizers"]["discriminator"] is not None
+    again = CK.save_checkpoint(model, ck.parent / "copy")
+    m2 = CK.load_checkpoint(again)
     assert _same(_state(model), _state(m2)) and m2.config == model.config
     with torch.no_grad():
         assert torch.equal(model.reconstruct(frames), m2.reconstruct(frames))
@@ -364,7 +371,7 @@ def test_encode_store_is_aligned_with_the_source(tiny_run, synth_store, tmp_path
     assert root.attrs["source_store"] == str(Path(synth_store).resolve())
     assert root.attrs["checkpoint"] == str(Path(tiny_run["checkpoint"]).resolve())
     assert root.attrs["checkpoint_config"]["latent_channels"] == 16 and root.attrs["dtype"] == dtype
-    model = R.load_checkpoint(tiny_run["checkpoint"])
+    model = CK.load_checkpoint(tiny_run["checkpoint"])
     for name in res["scenes"]:
         r = SceneReader(src, name)
         mu, lv = root[f"scenes/{name}/mu"], root[f"scenes/{name}/logvar"]
@@ -421,10 +428,7 @@ def test_reconstruction_is_reports_recon_and_fixed_frame(tiny_run, synth_store):
 # ------------------------------------------------------------------------------------------------
 
 def _cli() -> typer.Typer:
-    app = typer.Typer()
-    app.add_typer(train_app, name="train")
-    app.command("encode")(encode)
-    return app
+    return lopr_app
 
 
 def test_cli_train_resume_and_encode(synth_store, tmp_path):
@@ -448,7 +452,7 @@ def test_cli_train_resume_and_encode(synth_store, tmp_path):
     assert json.loads(r.output.strip().splitlines()[-1])["scenes"] == {"synth-0000": 60, "synth-0001": 60}
     r = runner.invoke(app, ["encode", "--checkpoint", str(tmp_path / "nothing"), "--data", str(synth_store),
                             "--out", str(tmp_path / "l2.zarr")])
-    assert r.exit_code == 2 and "neither a checkpoint" in r.output
+    assert r.exit_code == 2 and "neither a registered model" in r.output
     r = runner.invoke(app, ["train", "vaegan", "--data", str(tmp_path / "missing.zarr"), "--out", str(out)])
     assert r.exit_code == 2 and "does not exist" in r.output
 
@@ -490,13 +494,13 @@ def test_time_per_step_batch_8(config, frames):
     m, t = load_vaegan_config(config)
     m = dataclasses.replace(m, loss=dataclasses.replace(m.loss, perceptual="feature_matching"))
     torch.manual_seed(0)
-    model = R.create_model("vaegan", config=m)
+    model = MZ.create_model("vaegan", config=m)
     trainer = VAEGANTrainer(model, dataclasses.replace(t, batch_size=8))
     x = frames.repeat(2, 1, 1, 1)
-    trainer.step(x, 1)                                # warm-up (not an R1 step)
+    trainer.step_batch(x, 1)                                # warm-up (not an R1 step)
     times = []
     for i in range(1, 4):
         t0 = time.perf_counter()
-        trainer.step(x, i)
+        trainer.step_batch(x, i)
         times.append(time.perf_counter() - t0)
     print(f"{config.name}: {np.median(times):.3f} s/step (batch 8, CPU, {torch.get_num_threads()} threads)")

@@ -1,10 +1,10 @@
-"""Write manifests/*.json: the official nuScenes splits (from the devkit) and the synthetic splits."""
+"""Write ogmkit/manifests/*.json: the official nuScenes splits (from the devkit) and the synthetic splits."""
 import json
 from pathlib import Path
 
 from nuscenes.utils.splits import create_splits_scenes
 
-OUT = Path(__file__).resolve().parents[1] / "manifests"
+OUT = Path(__file__).resolve().parents[1] / "ogmkit" / "manifests"
 
 
 def main():

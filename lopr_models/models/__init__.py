@@ -1,8 +1,7 @@
-"""The model zoo. Importing this package registers every built-in model with the registry."""
-from .base import Predictor, check_frozen_dataclass
-from .fixed_frame import FixedFrame, FixedFrameConfig
-from .vaegan import VAEGAN, VAEGANConfig, VAEGANLossConfig
-from . import lopr as _lopr  # noqa: F401  (registers "lopr" and "lopr_deterministic")
+"""The model zoo. Importing this package registers every built-in family with the registry, so the
+lookups re-exported here (and from :mod:`lopr_models`) always see them."""
+from ..registry import create_model, get_model_entry, list_models
+from .base import Predictor
+from . import fixed_frame, vaegan, lopr  # noqa: F401  (each module registers its names)
 
-__all__ = ["Predictor", "check_frozen_dataclass", "FixedFrame", "FixedFrameConfig", "VAEGAN", "VAEGANConfig",
-           "VAEGANLossConfig"]
+__all__ = ["Predictor", "create_model", "get_model_entry", "list_models"]

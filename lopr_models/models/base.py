@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Predictor", "check_frozen_dataclass"]
+__all__ = ["Predictor", "check_frozen_dataclass", "require_predictor"]
 
 
 def check_frozen_dataclass(config: Any) -> None:
@@ -35,18 +35,31 @@ def check_frozen_dataclass(config: Any) -> None:
                         "(@dataclass(frozen=True))")
 
 
+def require_predictor(model: Any, name: str = "") -> "Predictor":
+    """``model`` when it is a :class:`Predictor`; a ``TypeError`` saying what it is otherwise."""
+    if not isinstance(model, Predictor):
+        raise TypeError(f"{name or type(model).__name__} holds a {type(model).__name__}, which does not forecast "
+                        "(a Predictor is needed)")
+    return model
+
+
 class Predictor(nn.Module, abc.ABC):
     """Abstract L-OGM sequence forecaster.
 
     Attributes:
         config: the frozen dataclass the model was built from (all a checkpoint needs besides the
             weights; see :mod:`lopr_models.registry`).
-        registry_name: the name under which :func:`lopr_models.registry.create_model` built it
+        registry_name: the name under which :func:`lopr_models.create_model` built it
             (``None`` for a model constructed directly; saving then looks the class up).
+        conditioning_keys: the conditioning inputs it reads (see below).
     """
 
     config: Any
     registry_name: str | None = None
+    #: the conditioning inputs the model reads from ``predict(..., conditioning=...)``: a subset of
+    #: ``camera``, ``map``, ``trajectory``, ``pose``, ``location``. The evaluation harness and
+    #: ``lopr predict`` load exactly these modalities. Set it per instance when it depends on the config.
+    conditioning_keys: tuple[str, ...] = ()
 
     def __init__(self, config: Any):
         super().__init__()

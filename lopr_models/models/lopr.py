@@ -539,19 +539,18 @@ class LOPR(Predictor):
         return True
 
     @torch.no_grad()
-    def load_conditioning_weights(self, source: "str | os.PathLike | LOPR", freeze: bool = False) -> int:
+    def load_conditioning_weights(self, source: "LOPR", freeze: bool = False) -> int:
         """Copy the shared conditioning encoder (map / trajectory / camera modules) from another LOPR
-        with the same conditioning config: a checkpoint directory or a model. This is the paper's
+        with the same conditioning config (a model; ``load_checkpoint`` a directory first). This is the paper's
         two-stage recipe: the camera module is first trained on a short deterministic L-OGM
         prediction task (``lopr_deterministic`` with cameras), then used by the stochastic model.
         ``freeze``: no gradients for the copied encoder afterwards. Returns the number of tensors."""
         if self.conditioning is None:
             raise ValueError("this model has no conditioning to initialise")
-        if isinstance(source, nn.Module):
-            other, where = source, type(source).__name__
-        else:
-            from ..registry import load_checkpoint
-            other, where = load_checkpoint(source), str(source)
+        if not isinstance(source, nn.Module):
+            raise TypeError("load_conditioning_weights takes a model; load a checkpoint with "
+                            "lopr_models.load_checkpoint first")
+        other, where = source, getattr(source, "checkpoint_path", type(source).__name__)
         if getattr(other, "conditioning", None) is None:
             raise ValueError(f"{where}: the source model has no conditioning encoder")
         mine, theirs = self.conditioning.state_dict(), other.conditioning.state_dict()

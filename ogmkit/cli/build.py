@@ -32,8 +32,9 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from ..build import BuildConfig, DaskExecutor, LocalExecutor, build_store, load_manifest_scenes, summary_dict
+    from ..build import BuildConfig, DaskExecutor, LocalExecutor, build_store, summary_dict
     from ..sources.base import SourceError, SourceSpec
+    from ..splits import scenes_of_split
     from ..store import StoreLocked
 
     console = Console(stderr=True)
@@ -49,7 +50,7 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
     wanted = list(scenes or [])
     if split:
         try:
-            wanted += load_manifest_scenes(split, kind, available)
+            wanted += scenes_of_split(split, kind, available)
         except ValueError as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2)
@@ -103,7 +104,7 @@ def nuscenes(
     dataroot: Annotated[Path, typer.Option(help="nuScenes dataroot (the folder holding the version folder).")],
     out: Annotated[Path, typer.Option(help="Zarr store to write or resume.")],
     version: Annotated[str, typer.Option(help="Version folder: v1.0-mini, v1.0-trainval, v1.0-synth, ...")] = "v1.0-trainval",
-    split: Annotated[Optional[str], typer.Option(help="A split in manifests/ (train, val, mini_train, ...) or a file of scene names.")] = None,
+    split: Annotated[Optional[str], typer.Option(help="A split of ogmkit/manifests/ (train, val, mini_train, ...) or a file of scene names.")] = None,
     scenes: Annotated[Optional[list[str]], typer.Option("--scene", help="Scene names (repeatable).")] = None,
     cells: Annotated[int, typer.Option(help="Grid cells per side.")] = 128,
     resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 1.0 / 3.0,

@@ -1,8 +1,4 @@
-"""The ``lopr`` command line (training and encoding commands join as the model zoo grows).
-
-    lopr version
-    lopr eval --data STORE --split val --models fixed_frame,CKPT_DIR --horizons 15,30 --samples 10 --out results/
-"""
+"""``lopr eval``: models on a store's split, in the results-table layout."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,14 +6,9 @@ from typing import Annotated, Optional
 
 import typer
 
-app = typer.Typer(help="lopr: train and evaluate L-OGM forecasting models.", no_args_is_help=True)
+from .options import MODEL_HELP, fail
 
-
-@app.command()
-def version():
-    """Print the lopr_models version."""
-    from . import __version__
-    typer.echo(__version__)
+__all__ = ["eval_"]
 
 
 def _int_list(text: str, what: str) -> list[int]:
@@ -30,10 +21,9 @@ def _int_list(text: str, what: str) -> list[int]:
     return values
 
 
-@app.command("eval")
 def eval_(
     data: Annotated[Path, typer.Option("--data", help="An L-OGM store written by `ogmkit build`.")],
-    models: Annotated[str, typer.Option(help="Comma-separated registry names and/or checkpoint directories.")],
+    models: Annotated[str, typer.Option(help=f"Comma-separated models, each {MODEL_HELP}.")],
     out: Annotated[Path, typer.Option(help="Output folder: results.md, results.csv, results.json, gifs/.")],
     split: Annotated[str, typer.Option(help="Split name of the manifests (val, train, mini_val...) or a scene "
                                             "list file; 'all' for every scene.")] = "val",
@@ -63,8 +53,9 @@ def eval_(
     from ogmkit.schema import SchemaError
     from ogmkit.store import open_store
 
-    from .evaluate import evaluate, write_results
-    from .registry import UnknownModelError
+    from ..checkpoint import describe_model
+    from ..evaluation import evaluate, write_results
+    from ..registry import UnknownModelError
 
     hs = _int_list(horizons, "--horizons")
     if threads is not None:
@@ -82,19 +73,11 @@ def eval_(
         raise typer.BadParameter(str(e), param_hint="--device") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise typer.BadParameter(f"{device}: CUDA is not available here", param_hint="--device")
-    from .registry import CONFIG_FILE, get_model_entry, list_models, read_checkpoint_config
     for spec in specs:   # fail on a bad name before any data is read (without building the models)
         try:
-            if (Path(spec) / CONFIG_FILE).is_file():
-                get_model_entry(read_checkpoint_config(spec)["model"])
-            else:
-                get_model_entry(spec)
-        except (UnknownModelError, ValueError) as e:
-            msg = str(e)
-            if not (Path(spec) / CONFIG_FILE).is_file():
-                msg = (f"unknown model {spec!r}: neither a registered model ({', '.join(list_models())}) nor a "
-                       f"checkpoint directory (with {CONFIG_FILE})")
-            raise typer.BadParameter(msg, param_hint="--models") from None
+            describe_model(spec)
+        except (UnknownModelError, FileNotFoundError, ValueError) as e:
+            raise typer.BadParameter(str(e), param_hint="--models") from None
     t0 = time.perf_counter()
     try:
         results = evaluate(data, None if split == "all" else split, specs, horizons=hs, observed=observed,
@@ -102,10 +85,8 @@ def eval_(
                            max_sequences=max_sequences, batch_size=batch_size, device=device,
                            split_kind=split_kind, seed=seed, gifs=gifs, out=out, speed_runs=speed_runs,
                            workers=workers, progress=typer.echo)
-    except (ValueError, KeyError) as e:
-        msg = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
-        typer.echo(f"error: {msg}", err=True)
-        raise typer.Exit(2)
+    except (ValueError, KeyError, TypeError) as e:
+        fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
     paths = write_results(results, out, hs, meta=dict(store=str(data), split=split, observed=observed, rate_hz=rate,
                                                       horizons=hs, samples=samples, device=device,
                                                       threads=torch.get_num_threads(),
@@ -113,18 +94,3 @@ def eval_(
     typer.echo(paths["md"].read_text())
     n_gifs = sum(len(r.gifs) for r in results)
     typer.echo(f"wrote {paths['md']}, {paths['csv']}, {paths['json']}" + (f" and {n_gifs} GIFs" if n_gifs else ""))
-
-
-
-# Training, encoding and prediction commands (their modules import torch lazily per command).
-from .cli_lopr import predict as _predict, train_lopr as _train_lopr  # noqa: E402
-from .cli_train import encode as _encode, train_app as _train_app  # noqa: E402
-
-_train_app.command("lopr")(_train_lopr)
-app.add_typer(_train_app, name="train")
-app.command("encode")(_encode)
-app.command("predict")(_predict)
-
-
-if __name__ == "__main__":
-    app()

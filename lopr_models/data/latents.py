@@ -39,7 +39,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .data import LOCATIONS, NUM_AUGMENTATIONS, Augmentation, OGMSequenceDataset
+from .augment import LOCATIONS, Augmentation, location_one_hot
+from .windows import OGMSequenceDataset
 
 __all__ = ["AUGMENT_MODES", "LatentWindowDataset", "WindowSampler", "latent_stats", "collate"]
 
@@ -99,7 +100,7 @@ class LatentWindowDataset(Dataset):
     # ---------------------------------------------------------------------------------------------
     def _latent_root(self):
         if self._root is None:
-            from .encode import open_latents
+            from .latent_store import open_latents
             self._root = open_latents(self.latents)
         return self._root
 
@@ -179,7 +180,6 @@ class LatentWindowDataset(Dataset):
                 if key in item:
                     out[key] = item[key]
         else:
-            from .data import location_one_hot
             out["location"] = torch.from_numpy(location_one_hot(
                 self.index.scene_info[(w.store, w.scene)]["location"], self.index.locations))
         if self.mode != "online":

@@ -1,0 +1,305 @@
+"""Self-describing checkpoints, and the one way to name a model everywhere.
+
+    save_checkpoint(model, "runs/x/checkpoints/step_00001000", training_state={...}, ema=ema_model)
+    model = load_checkpoint("runs/x")                  # a run directory: its latest checkpoint
+    model = load_model("fixed_frame")                  # a registered name, a checkpoint or a run directory
+
+A checkpoint is a directory:
+
+* ``config.json``: format name and version, the registered model name, the config class and every
+  config field (JSON; tuples are stored as lists and come back as tuples), which weight files exist;
+* ``model.safetensors``: the state dict (no pickle; an empty but valid file for models without
+  parameters);
+* ``ema.safetensors`` (optional): the exponential moving average of the weights, same keys.
+  :func:`load_checkpoint` uses it by default (``weights="auto"``) because evaluation should; training
+  resumes from the raw weights (``weights="raw"``);
+* ``training_state.pt`` (optional): ``torch.save`` of a dict made only of tensors, numbers, strings,
+  bytes, ``None``, ``torch.dtype`` / ``torch.device`` / ``torch.Size`` and containers of those. It is
+  checked when saving and read with ``torch.load(weights_only=True)``.
+
+Loading never unpickles arbitrary objects: it reads JSON, safetensors and ``weights_only`` pickles.
+``config.json`` is written last, so a directory that has one is complete. Older checkpoints holding
+``model.pt`` (a ``weights_only`` state dict) still load.
+
+A *run directory* (:class:`lopr_models.training.RunDir`) holds ``checkpoints/step_NNNNNNNN/`` and
+``checkpoints/latest``; :func:`resolve_checkpoint` turns one into its latest complete checkpoint.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+from .models import get_model_entry, list_models
+from .registry import UnknownModelError, config_from_dict, config_to_dict
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "CONFIG_FILE", "SAFETENSORS_FILE", "EMA_FILE", "TRAINING_STATE_FILE",
+           "save_checkpoint", "load_checkpoint", "load_training_state", "read_checkpoint_config",
+           "resolve_checkpoint", "is_checkpoint", "load_model", "describe_model", "CheckpointError"]
+
+FORMAT = "lopr_models.checkpoint"
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+SAFETENSORS_FILE = "model.safetensors"
+EMA_FILE = "ema.safetensors"
+LEGACY_TORCH_WEIGHTS_FILE = "model.pt"
+TRAINING_STATE_FILE = "training_state.pt"
+CHECKPOINT_PREFIX = "step_"
+WEIGHTS_CHOICES = ("auto", "ema", "raw")
+
+
+class CheckpointError(ValueError):
+    """A path that is not a usable checkpoint; the message names the file and the problem."""
+
+
+def _qualname(obj: Any) -> str:
+    return f"{obj.__module__}.{obj.__qualname__}"
+
+
+def _name_of(model: Any) -> str:
+    name = getattr(model, "registry_name", None)
+    if name is not None:
+        try:
+            if isinstance(model, get_model_entry(name).model_cls):
+                return name
+        except UnknownModelError:
+            pass
+    from .registry import _REGISTRY
+
+    for n, e in _REGISTRY.items():
+        if type(model) is e.model_cls:
+            return n
+    raise ValueError(f"{type(model).__name__} is not a registered model class; register it with "
+                     "@register_model before saving")
+
+
+def _check_weights_only_safe(obj: Any, where: str) -> None:
+    import torch
+
+    if type(obj) in (torch.Tensor, torch.nn.Parameter):
+        return
+    if obj is None or type(obj) in (bool, int, float, complex, str, bytes, torch.dtype, torch.device, torch.Size):
+        return
+    if type(obj) in (list, tuple, set):
+        for i, v in enumerate(obj):
+            _check_weights_only_safe(v, f"{where}[{i}]")
+        return
+    if type(obj) in (dict, collections.OrderedDict):
+        for k, v in obj.items():
+            _check_weights_only_safe(k, f"{where} key {k!r}")
+            _check_weights_only_safe(v, f"{where}[{k!r}]")
+        return
+    hint = " (convert NumPy data with torch.from_numpy / .item())" if type(obj).__module__ == "numpy" else ""
+    raise TypeError(f"{where} has type {type(obj).__module__}.{type(obj).__qualname__}, which "
+                    f"torch.load(weights_only=True) will not read back{hint}; use tensors, numbers, "
+                    "strings, None and lists / tuples / sets / dicts of them")
+
+
+def _replace_atomically(write: Callable[[Path], None], dest: Path) -> None:
+    tmp = dest.with_name(f".{dest.name}.partial")
+    try:
+        write(tmp)
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_checkpoint(model: Any, path: str | os.PathLike, training_state: dict | None = None,
+                    ema: Any = None) -> Path:
+    """Write ``model`` (a registered model built from its config) to the directory ``path``.
+
+    ``ema``: a module of the same class holding the averaged weights (written as ``ema.safetensors``).
+    Creates the directory if needed and replaces an existing checkpoint there (stale optional files
+    are removed). Returns the directory.
+    """
+    import torch
+    from safetensors.torch import save_model
+
+    name = _name_of(model)
+    entry = get_model_entry(name)
+    config = getattr(model, "config", None)
+    if type(config) is not entry.config_cls:
+        raise TypeError(f"model.config must be a {entry.config_cls.__name__}, got {type(config).__name__}")
+    cfg_json = config_to_dict(config)
+    if training_state is not None:
+        if type(training_state) not in (dict, collections.OrderedDict):
+            raise TypeError(f"training_state must be a dict, got {type(training_state).__name__}")
+        _check_weights_only_safe(training_state, "training_state")
+    if ema is not None and type(ema) is not type(model):
+        raise TypeError(f"ema must be a {type(model).__name__} like the model, got {type(ema).__name__}")
+
+    root = Path(path)
+    root.mkdir(parents=True, exist_ok=True)
+    if (root / CONFIG_FILE).exists():
+        (root / CONFIG_FILE).unlink()  # the directory is incomplete until the new one is written
+    _replace_atomically(lambda p: save_model(model, str(p), metadata={"format": "pt"}), root / SAFETENSORS_FILE)
+    optional = {EMA_FILE: ema, TRAINING_STATE_FILE: training_state, LEGACY_TORCH_WEIGHTS_FILE: None}
+    for fname, obj in optional.items():
+        if obj is None:
+            if (root / fname).exists():
+                (root / fname).unlink()
+        elif fname == EMA_FILE:
+            _replace_atomically(lambda p: save_model(obj, str(p), metadata={"format": "pt"}), root / fname)
+        else:
+            _replace_atomically(lambda p: torch.save(obj, p), root / fname)
+
+    from . import __version__
+
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model": name,
+        "config_class": _qualname(entry.config_cls),
+        "config": cfg_json,
+        "weights": SAFETENSORS_FILE,
+        "ema": EMA_FILE if ema is not None else None,
+        "training_state": TRAINING_STATE_FILE if training_state is not None else None,
+        "lopr_models_version": __version__,
+        "torch_version": torch.__version__,
+    }
+    text = json.dumps(meta, indent=2, sort_keys=False) + "\n"
+    _replace_atomically(lambda p: p.write_text(text), root / CONFIG_FILE)
+    return root
+
+
+def is_checkpoint(path: str | os.PathLike) -> bool:
+    return (Path(path) / CONFIG_FILE).is_file()
+
+
+def _run_checkpoints(run: Path) -> list[tuple[int, Path]]:
+    out = []
+    ck = run / "checkpoints"
+    if ck.is_dir():
+        for d in ck.iterdir():
+            if d.is_dir() and d.name.startswith(CHECKPOINT_PREFIX) and is_checkpoint(d):
+                try:
+                    out.append((int(d.name[len(CHECKPOINT_PREFIX):]), d))
+                except ValueError:
+                    continue
+    return sorted(out)
+
+
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """A checkpoint directory as it is, or a run directory's latest complete checkpoint (the one
+    ``checkpoints/latest`` names, else the newest ``checkpoints/step_*``)."""
+    p = Path(path)
+    if is_checkpoint(p):
+        return p
+    latest = p / "checkpoints" / "latest"
+    if latest.is_file():
+        d = p / "checkpoints" / latest.read_text().strip()
+        if is_checkpoint(d):
+            return d
+    found = _run_checkpoints(p)
+    if found:
+        return found[-1][1]
+    if not p.exists():
+        raise FileNotFoundError(f"{p} does not exist")
+    raise FileNotFoundError(f"{p} is neither a checkpoint (no {CONFIG_FILE}) nor a run directory with checkpoints")
+
+
+def read_checkpoint_config(path: str | os.PathLike) -> dict:
+    """The parsed ``config.json`` of a checkpoint (or of a run directory's latest one), after checking
+    its format."""
+    f = resolve_checkpoint(path) / CONFIG_FILE
+    try:
+        meta = json.loads(f.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{f}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"{f} is not a {FORMAT} file")
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise CheckpointError(f"{f} has format version {version!r}; this lopr_models reads up to "
+                              f"{FORMAT_VERSION} (upgrade lopr_models)")
+    return meta
+
+
+def _load_weights(model, root: Path, fname: str) -> None:
+    import torch
+
+    f = root / fname
+    if not f.is_file():
+        raise CheckpointError(f"{f} is missing (named by {root / CONFIG_FILE})")
+    if fname == LEGACY_TORCH_WEIGHTS_FILE:
+        model.load_state_dict(torch.load(f, map_location="cpu", weights_only=True), strict=True)
+        return
+    from safetensors.torch import load_model as load_safetensors
+
+    load_safetensors(model, str(f), strict=True)
+
+
+def load_checkpoint(path: str | os.PathLike, device: Any = "cpu", weights: str = "auto"):
+    """Rebuild a model from a checkpoint directory (or a run directory: its latest checkpoint):
+    registered name + config from ``config.json``, weights strictly (missing or unexpected keys raise).
+
+    ``weights``: ``auto`` (the EMA weights when the checkpoint has them, else the raw ones), ``ema``
+    (an error without them) or ``raw``. Returns the model on ``device`` in eval mode, with
+    ``model.checkpoint_path`` and ``model.weights_used`` (``"ema"`` / ``"raw"``) set.
+    """
+    if weights not in WEIGHTS_CHOICES:
+        raise ValueError(f"weights must be one of {WEIGHTS_CHOICES}, got {weights!r}")
+    root = resolve_checkpoint(path)
+    meta = read_checkpoint_config(root)
+    entry = get_model_entry(meta["model"])
+    config = config_from_dict(entry.config_cls, meta.get("config", {}))
+    model = entry.model_cls(config)
+    if getattr(model, "config", None) is not config:
+        model.config = config
+    model.registry_name = entry.name
+    ema = meta.get("ema")
+    if weights == "ema" and not ema:
+        raise CheckpointError(f"{root} has no EMA weights (train with train.ema_decay > 0)")
+    use_ema = bool(ema) and weights in ("auto", "ema")
+    _load_weights(model, root, ema if use_ema else meta.get("weights", SAFETENSORS_FILE))
+    model.checkpoint_path = str(root)
+    model.weights_used = "ema" if use_ema else "raw"
+    return model.to(device).eval()
+
+
+def load_training_state(path: str | os.PathLike, device: Any = "cpu") -> dict | None:
+    """The training state saved with a checkpoint (``torch.load(..., weights_only=True)``, tensors
+    mapped to ``device``), or None when the checkpoint has none."""
+    import torch
+
+    f = resolve_checkpoint(path) / TRAINING_STATE_FILE
+    if not f.is_file():
+        return None
+    return torch.load(f, map_location=device, weights_only=True)
+
+
+def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
+    """``(label, source)`` of a model spec without building it: a registered name gives ``(name,
+    "registry")``; a checkpoint or run directory ``("model:step_N", checkpoint path)``. Raises
+    :class:`UnknownModelError` naming the three accepted forms otherwise."""
+    p = Path(spec)
+    if p.exists():
+        ck = resolve_checkpoint(p)
+        return f"{read_checkpoint_config(ck)['model']}:{ck.name}", str(ck)
+    try:
+        get_model_entry(str(spec))
+    except UnknownModelError:
+        raise UnknownModelError(f"unknown model {str(spec)!r}: neither a registered model "
+                                f"({', '.join(list_models()) or 'none'}), nor a checkpoint directory (with "
+                                f"{CONFIG_FILE}), nor a run directory with checkpoints") from None
+    return str(spec), "registry"
+
+
+def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "auto", **overrides: Any):
+    """A model from any of its three names: a registered name (built from its default config plus
+    ``overrides``, random init), a checkpoint directory or a run directory (its latest checkpoint).
+    Returns the model in eval mode with ``model.model_label`` set (see :func:`describe_model`)."""
+    from .models import create_model
+
+    label, source = describe_model(spec)
+    if source == "registry":
+        model = create_model(str(spec), device=device, **overrides).eval()
+    else:
+        if overrides:
+            raise ValueError(f"{spec} is a checkpoint: config overrides {sorted(overrides)} do not apply")
+        model = load_checkpoint(source, device=device, weights=weights)
+    model.model_label = label
+    return model

@@ -1,0 +1,4 @@
+"""``python -m lopr_models.cli ...`` (what ``torchrun ... -m lopr_models.cli train ...`` runs)."""
+from . import app
+
+app()

@@ -1,0 +1,271 @@
+"""Evaluation harness: registered models (or checkpoints) on a store's split, in the layout of Table 2
+of the LOPR paper (Lange et al.).
+
+For every horizon (5 -> 15 and 5 -> 30 frames at 10 Hz by default) and every window of the split
+(:class:`lopr_models.data.OGMSequenceDataset`, no augmentation), each model predicts ``K`` samples
+(``samples``, default 10; deterministic models, ``model.is_stochastic == False``, give 1). Per
+sequence:
+
+* IS (Image Similarity, lower is better) of every sample and frame; the best sample is the one
+  with the lowest mean IS over the horizon (:func:`lopr_models.metrics.best_of_k`), and the
+  sequence's IS is that sample's mean over the horizon;
+* MSE and SSIM of the chosen sample, averaged over the horizon; F1 of occupied cells (p >= 0.85)
+  of the chosen sample, with the counts pooled over the horizon (sequences without any occupied
+  cell in prediction and truth are left out of the F1 mean).
+
+Each figure is reported as mean +- standard error over the sequences (:func:`metrics.summarize`).
+
+Speed and memory (:mod:`lopr_models.evaluation.profiling`): one prediction of ``speed_horizon`` (15) frames,
+one sample, batch 1, on a real observed window.
+
+Models are :class:`~lopr_models.models.base.Predictor` s named in any of the three ways
+(:func:`lopr_models.checkpoint.load_model`); a checkpoint's EMA weights are used when it has them.
+Models that take conditioning declare it with an attribute ``conditioning_keys`` (a subset of
+``camera``, ``map``, ``trajectory``, ``pose``, ``location``); the harness then loads those
+modalities and passes them in ``conditioning`` (batched as the dataset returns them; ``map`` holds
+all observed and future frames).
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from .. import metrics as M
+from ..checkpoint import describe_model, load_model
+from ..data.windows import NoWindowsError, OGMSequenceDataset
+from ..models.base import require_predictor
+from .profiling import measure_memory, measure_speed
+
+__all__ = ["HorizonMetrics", "ModelResult", "evaluate", "paired_difference", "CONDITIONING_KEYS"]
+
+CONDITIONING_KEYS = ("camera", "map", "trajectory", "pose", "location")
+
+
+@dataclass
+class HorizonMetrics:
+    horizon: int
+    observed: int
+    n_sequences: int = 0
+    samples: int = 0
+    is_mean: float = math.nan
+    is_sem: float = math.nan
+    mse_mean: float = math.nan
+    mse_sem: float = math.nan
+    ssim_mean: float = math.nan
+    ssim_sem: float = math.nan
+    f1_mean: float = math.nan
+    f1_sem: float = math.nan
+    n_f1: int = 0
+    is_curve_mean: list = field(default_factory=list)   #: per future frame, over sequences
+    is_curve_sem: list = field(default_factory=list)
+    #: best-of-K IS of each window (mean over its future frames), in window order: the same windows
+    #: for every model of one ``evaluate`` call, so two models can be compared window by window
+    #: (:func:`paired_difference`).
+    is_per_sequence: list = field(default_factory=list)
+    note: str = ""                                       #: why the horizon has no result
+
+    @property
+    def label(self) -> str:
+        return f"{self.observed}→{self.horizon}"
+
+    @property
+    def key(self) -> str:
+        return f"{self.observed}_{self.horizon}"
+
+
+@dataclass
+class ModelResult:
+    name: str
+    source: str                      #: "registry" or the checkpoint directory
+    stochastic: bool
+    samples: int                     #: K used
+    horizons: dict = field(default_factory=dict)  #: horizon -> HorizonMetrics
+    hz: float = math.nan
+    seconds_per_prediction: float = math.nan
+    memory_mb: float = math.nan
+    memory_kind: str = ""
+    device: str = "cpu"
+    gifs: list = field(default_factory=list)
+    is_recon: float = math.nan       #: reconstruction IS of the model's latent space (VAE-GAN), if it has one
+    is_recon_sem: float = math.nan
+    weights: str = "raw"             #: "ema" when a checkpoint's EMA weights were used, "init" for a registered name
+
+
+class _Acc:
+    def __init__(self):
+        self.is_seq, self.is_frames, self.mse, self.ssim, self.f1 = [], [], [], [], []
+
+
+def _summary(values: list) -> tuple[float, float]:
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return math.nan, math.nan
+    return M.summarize(v)
+
+
+def paired_difference(a: HorizonMetrics, b: HorizonMetrics) -> dict:
+    """IS of ``a`` minus IS of ``b`` window by window (both from one :func:`evaluate` call, so the
+    same windows in the same order): ``mean``, ``sem`` (standard error of the mean difference),
+    ``wins`` (windows where ``a`` is lower, i.e. better) and ``n``. Negative ``mean``: ``a`` is better."""
+    x, y = np.asarray(a.is_per_sequence, np.float64), np.asarray(b.is_per_sequence, np.float64)
+    if x.shape != y.shape or x.size == 0:
+        raise ValueError(f"need per-window IS of the same windows, got {x.size} and {y.size} values")
+    d = x - y
+    mean, sem = M.summarize(d)
+    return {"mean": float(mean), "sem": float(sem), "wins": int((d < 0).sum()), "n": int(d.size)}
+
+
+def _safe(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", s)
+
+
+def _batches(ds, indices: np.ndarray, batch_size: int, workers: int):
+    from torch.utils.data import DataLoader, Subset
+    return DataLoader(Subset(ds, indices.tolist()), batch_size=batch_size, shuffle=False, num_workers=workers)
+
+
+def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any], horizons: Sequence[int] = (15, 30),
+             observed: int = 5, samples: int = 10, rate_hz: float | None = 10.0, window_step: int | None = None,
+             max_sequences: int | None = None, batch_size: int = 4, device: str = "cpu",
+             split_kind: str = "auto", seed: int = 0, gifs: int = 0, out: str | os.PathLike | None = None,
+             speed_runs: int = 10, speed_horizon: int = 15, workers: int = 0,
+             progress: Callable[[str], None] | None = None, recon_frames: int | None = 200) -> list[ModelResult]:
+    """Evaluate ``models`` (model names: registered, checkpoint or run directories; ``(label, name)`` or
+    ``(label, model)`` pairs) on
+    ``split`` of ``store``. Returns one :class:`ModelResult` per model; a horizon for which no window
+    fits has ``n_sequences == 0`` and a ``note``. GIFs (``gifs`` per model and horizon) go to
+    ``out/gifs`` through :func:`ogmkit.viz.render_forecast`."""
+    say = progress or (lambda _msg: None)
+    if isinstance(samples, bool) or samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples!r}")
+    loaded = []
+    for m in models:
+        if isinstance(m, (str, os.PathLike)):
+            label, src = describe_model(m)
+            loaded.append((label, src, require_predictor(load_model(m, device), str(m))))
+        elif isinstance(m[1], (str, os.PathLike)):        # (label, model name)
+            label, spec = m
+            loaded.append((label, describe_model(spec)[1], require_predictor(load_model(spec, device), str(spec))))
+        else:
+            label, model = m
+            loaded.append((label, "given", require_predictor(model, label).to(device).eval()))
+    if not loaded:
+        raise ValueError("no model to evaluate")
+    want = set()
+    for _, _, model in loaded:
+        bad = set(model.conditioning_keys) - set(CONDITIONING_KEYS)
+        if bad:
+            raise ValueError(f"{type(model).__name__}.conditioning_keys has unknown keys {sorted(bad)}")
+        want |= set(model.conditioning_keys)
+    results = [ModelResult(name=label, source=src, stochastic=model.is_stochastic,
+                           samples=samples if model.is_stochastic else 1, device=str(device),
+                           weights=getattr(model, "weights_used", "raw" if src != "registry" else "init"))
+               for label, src, model in loaded]
+    gif_dir = Path(out) / "gifs" if (out is not None and gifs > 0) else None
+    speed_input = None
+    grid = None
+    for h in horizons:
+        try:
+            ds = OGMSequenceDataset(store, split=split, split_kind=split_kind, observed=observed, future=int(h),
+                                    rate_hz=rate_hz, window_step=window_step, cameras="camera" in want,
+                                    maps="map" in want, trajectory=bool({"trajectory", "pose"} & want),
+                                    location="location" in want, augment=False)
+        except NoWindowsError as e:
+            say(f"{observed}->{h}: skipped: {e}")
+            for r in results:
+                r.horizons[int(h)] = HorizonMetrics(int(h), observed, note=str(e))
+            continue
+        grid = ds.grid
+        n = len(ds)
+        idx = np.arange(n)
+        if max_sequences is not None and max_sequences < n:
+            idx = np.unique(np.linspace(0, n - 1, max(1, int(max_sequences))).round().astype(np.int64))
+        gif_at = set(np.unique(np.linspace(0, len(idx) - 1, min(gifs, len(idx))).round().astype(int)).tolist()) \
+            if gif_dir is not None else set()
+        say(f"{observed}->{h}: {len(idx)} of {n} windows from {len(ds.scene_info)} scenes")
+        accs = [_Acc() for _ in loaded]
+        pos = 0
+        gens = [torch.Generator(device=device).manual_seed(seed) for _ in loaded]
+        for batch in _batches(ds, idx, batch_size, workers):
+            ogm = batch["ogm"]
+            obs, target = ogm[:, :observed], ogm[:, observed:].numpy()
+            if speed_input is None:
+                speed_input = obs[:1].clone()
+            B = obs.shape[0]
+            for mi, (label, _, model) in enumerate(loaded):
+                cond = {k: (batch[k].to(device) if isinstance(batch[k], torch.Tensor) else batch[k])
+                        for k in model.conditioning_keys if k in batch}
+                K = results[mi].samples
+                with torch.inference_mode():
+                    pred = model.predict(obs.to(device), int(h), K, conditioning=cond, generator=gens[mi])
+                pred = pred.float().cpu().numpy()
+                is_v = M.image_similarity(pred, target[:, None], num_threads=max(1, torch.get_num_threads()))
+                best, choice = M.best_of_k(is_v)
+                chosen = pred[np.arange(B), choice]
+                a = accs[mi]
+                a.is_seq += best.mean(axis=1).tolist()
+                a.is_frames.append(best)
+                a.mse += np.asarray(M.mse(chosen, target)).mean(axis=1).tolist()
+                a.ssim += np.asarray(M.ssim(chosen, target)).mean(axis=1).tolist()
+                tp, fp, fn = (c.sum(axis=1) for c in M.occupied_confusion(chosen, target))
+                den = 2 * tp + fp + fn
+                a.f1 += np.where(den > 0, 2 * tp / np.maximum(den, 1), np.nan).tolist()
+                for b in range(B):
+                    if pos + b in gif_at:
+                        order = [int(choice[b])] + [k for k in range(K) if k != int(choice[b])][:2]
+                        f = gif_dir / f"{_safe(label)}_{observed}-{h}_{_safe(batch['scene'][b])}_" \
+                                      f"{int(batch['start'][b]):05d}.gif"
+                        f.parent.mkdir(parents=True, exist_ok=True)
+                        from ogmkit.viz import render_forecast
+                        render_forecast(obs[b].numpy(), target[b], pred[b, order], grid, f,
+                                        is_values=is_v[b, order],
+                                        title=f"{label} {batch['scene'][b]} @{int(batch['start'][b])} "
+                                              f"IS {best[b].mean():.2f}")
+                        results[mi].gifs.append(str(f))
+            pos += B
+        for mi, r in enumerate(results):
+            a = accs[mi]
+            hm = HorizonMetrics(int(h), observed, n_sequences=len(a.is_seq), samples=r.samples)
+            hm.is_mean, hm.is_sem = _summary(a.is_seq)
+            hm.is_per_sequence = [float(v) for v in a.is_seq]
+            hm.mse_mean, hm.mse_sem = _summary(a.mse)
+            hm.ssim_mean, hm.ssim_sem = _summary(a.ssim)
+            hm.f1_mean, hm.f1_sem = _summary(a.f1)
+            hm.n_f1 = int(np.isfinite(a.f1).sum())
+            if a.is_frames:
+                cm, cs = M.summarize(np.concatenate(a.is_frames), axis=0)
+                hm.is_curve_mean, hm.is_curve_sem = np.atleast_1d(cm).tolist(), np.atleast_1d(cs).tolist()
+            r.horizons[int(h)] = hm
+            say(f"  {r.name}: IS {observed}->{h} {hm.is_mean:.3f} ± {hm.is_sem:.3f} over {hm.n_sequences}")
+    if speed_input is None:
+        # No window at any horizon: time on a blank observation of the store's grid.
+        from ogmkit.grid import GridSpec
+        from ogmkit.store import open_store
+        H, W = GridSpec.from_attr(open_store(store).attrs["grid"]).shape
+        speed_input = torch.full((1, observed, H, W), 0.5)
+    # Reconstruction IS of each model's latent space: the VAE-GAN itself, or the one a LOPR model decodes with.
+    recon_scenes = sorted({name for (_, name) in ds.scene_info}) if "ds" in locals() else None
+    for (label, _, model), r in zip(loaded, results):
+        vae = model if hasattr(model, "encode") and hasattr(model, "decode") else getattr(model, "vaegan", None)
+        if isinstance(vae, torch.nn.Module):
+            from .reconstruction import reconstruction_is
+            rec = reconstruction_is(vae, store, scenes=recon_scenes, max_frames=recon_frames)
+            r.is_recon, r.is_recon_sem = float(rec["is_recon"]), float(rec["is_recon_sem"])
+            say(f"  {label}: IS_recon {r.is_recon:.3f} ± {r.is_recon_sem:.3f} over {rec['n_frames']} frames")
+    # All timings first, then all memory figures (the memory probe changes glibc's mmap threshold).
+    for (label, _, model), r in zip(loaded, results):
+        s = measure_speed(model, speed_input, horizon=speed_horizon, runs=speed_runs)
+        r.hz, r.seconds_per_prediction = s["hz"], s["seconds"]
+    for (label, _, model), r in zip(loaded, results):
+        s = measure_memory(model, speed_input, horizon=speed_horizon)
+        r.memory_mb, r.memory_kind = s["memory_mb"], s["memory_kind"]
+        say(f"  {label}: {r.hz:.1f} Hz, {r.memory_mb:.1f} MB")
+    return results
