@@ -291,11 +291,32 @@ def _closure(stages: dict[str, dict], target: str) -> list[str]:
     return seen
 
 
+class _InProcess:
+    """A stand-in for the process pool that runs each stage at once, in this process (``jobs=0``)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as e:          # noqa: BLE001  (re-raised by fut.result())
+            fut.set_exception(e)
+        return fut
+
+
 def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "full", jobs: int = 1,
                threads: int = 1, reuse: Mapping[str, str] | None = None, stores: Mapping[str, str] | None = None,
                publish: str | os.PathLike | None = None, say: Callable[[str], None] = print) -> dict:
     """Run (or resume) the recipe at ``path`` in ``out``; see the module docstring.
 
+    ``jobs``: stages at a time, each in a process of its own (0: one at a time in this process).
     ``stores``: stage name -> an existing output to use instead of running the stage (e.g. a store the
     tests already built). Returns the summary written to ``out/summary.json``.
     """
@@ -323,7 +344,10 @@ def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "ful
     t0 = time.perf_counter()
     import multiprocessing as mp
 
-    with ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=mp.get_context("spawn")) as pool:
+    pool_cm = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) if jobs > 0 \
+        else _InProcess()
+    jobs = max(1, jobs)
+    with pool_cm as pool:
         while pending or running:
             for n in list(pending):
                 st = stages[n]
@@ -335,7 +359,7 @@ def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "ful
                     outputs[n] = outputs[st["of"]]
                     info[n] = {"kind": "alias", "of": st["of"], "output": outputs[n], "seconds": 0.0}
                     continue
-                if len(running) >= max(1, jobs):
+                if len(running) >= jobs:
                     pending.insert(0, n)
                     break
                 resolved = _resolve({k: v for k, v in st.items() if k != "kind"}, outputs)

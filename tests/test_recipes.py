@@ -1,0 +1,86 @@
+"""Every recipe under recipes/ runs end to end at its tiny size (on the test store), resumes, and
+reports; recipe files with mistakes are refused with the file and the field named."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from lopr_models.recipes import RecipeError, load_recipe, run_recipe
+
+REPO = Path(__file__).resolve().parents[1]
+RECIPES = sorted((REPO / "recipes").glob("*.json"))
+
+
+def test_every_recipe_file_loads_at_every_size():
+    assert {p.stem for p in RECIPES} >= {"lopr_vs_fixed_frame", "conditioning_ablation"}
+    for p in RECIPES:
+        raw = json.loads(p.read_text())
+        for size in ["full", *raw.get("sizes", {})]:
+            r = load_recipe(p, size)
+            assert r["name"] == p.stem and r["documents"], p
+            for doc in r["documents"]:
+                assert (REPO / doc.split("#")[0]).is_file(), (p, doc)
+
+
+@pytest.fixture(scope="module")
+def lopr_recipe_run(synth_store, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("recipe") / "lopr"
+    run_recipe(REPO / "recipes" / "lopr_vs_fixed_frame.json", out, size="tiny", stores={"store": synth_store},
+               jobs=0, say=lambda m: None)
+    return out
+
+
+def _check_report(out: Path, models: set[str]) -> None:
+    md = (out / "results.md").read_text()
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert models <= {r["model"] for r in rows if r["kind"] == "is_best_of_k"}
+    assert any(r["kind"] == "paired" for r in rows) and "Paired differences" in md
+    summary = json.loads((out / "summary.json").read_text())
+    assert all(s.get("output") is not None for s in summary["stages"].values())
+
+
+def test_lopr_recipe_tiny_runs_resumes_and_publishes(lopr_recipe_run, synth_store, tmp_path):
+    out = lopr_recipe_run
+    _check_report(out, {"lopr", "lopr_deterministic", "vaegan_fixed_frame", "fixed_frame"})
+    assert "## Reconstruction" in (out / "results.md").read_text()
+    assert (out / "lopr" / "run" / "checkpoints" / "latest").is_file()
+    said = []
+    run_recipe(REPO / "recipes" / "lopr_vs_fixed_frame.json", out, size="tiny", stores={"store": synth_store},
+               publish=tmp_path / "pub", say=said.append)
+    assert sum("done earlier" in m for m in said) == 7 and not any("started" in m for m in said)
+    assert {f.name for f in (tmp_path / "pub").iterdir()} == {"results.md", "results.csv", "summary.json"}
+
+
+def test_conditioning_ablation_tiny_reuses_the_lopr_recipes_vaegan(lopr_recipe_run, synth_store, tmp_path):
+    out = tmp_path / "ablation"
+    summary = run_recipe(REPO / "recipes" / "conditioning_ablation.json", out, size="tiny",
+                         stores={"store": synth_store}, reuse={"lopr_vs_fixed_frame": str(lopr_recipe_run)},
+                         jobs=2, say=lambda m: None)
+    assert summary["stages"]["vaegan"]["kind"] == "reused"
+    _check_report(out, {"lopr", "+trajectory", "+maps", "+cameras", "+trajectory +maps +cameras", "fixed_frame"})
+    stage2 = json.loads((out / "cameras" / "config.json").read_text())["train"]
+    assert stage2["freeze_conditioning"] and stage2["init_conditioning"] == str(out / "cameras_det" / "run")
+
+
+def test_synthetic_store_stage_and_recipe_errors(tmp_path):
+    r = tmp_path / "r.json"
+    r.write_text(json.dumps({"documents": [], "stages": {"store": {
+        "kind": "synthetic_store", "synth": {"n_scenes": 1, "seconds": 0.5, "cameras": False}, "build": {"maps": False}}}}))
+    s = run_recipe(r, tmp_path / "out", jobs=0, say=lambda m: None)
+    from ogmkit.store import validate_store
+
+    assert validate_store(s["stages"]["store"]["output"]) == []
+    r.write_text("{\"stages\": {\"a\": {\"kind\": \"train_lopr\", \"data\": \"@nope\"}}}")
+    with pytest.raises(RecipeError, match="r.json: stage 'a' names '@nope'"):
+        load_recipe(r)
+    r.write_text("{\"stages\": {\"a\": {\"kind\": \"bake\"}}}")
+    with pytest.raises(RecipeError, match="needs a 'kind'"):
+        load_recipe(r)
+    r.write_text("{\"stages\": ")
+    with pytest.raises(RecipeError, match="r.json: not JSON"):
+        load_recipe(r)
+    with pytest.raises(RecipeError, match="no size 'huge'"):
+        load_recipe(REPO / "recipes" / "lopr_vs_fixed_frame.json", "huge")
