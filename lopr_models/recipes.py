@@ -13,7 +13,7 @@ A recipe is a JSON object::
 Stages run in the order they are listed, as soon as the stages they name are done; ``--jobs N`` runs up
 to N ready stages at a time in separate processes (one torch thread each by default). A string
 ``"@name"`` anywhere in a stage is replaced by stage ``name``'s output: a store, a run directory, a
-latent store. Each stage writes into ``OUT/<name>/`` and leaves ``OUT/<name>/stage.json`` when done; a
+latent store (``"@name/sub/path"``: a path inside it, e.g. one checkpoint of a run). Each stage writes into ``OUT/<name>/`` and leaves ``OUT/<name>/stage.json`` when done; a
 rerun skips finished stages and resumes unfinished training runs, so a recipe is resumable. ``sizes``
 holds overrides merged into the recipe (``--size tiny``: seconds instead of hours).
 
@@ -31,7 +31,10 @@ Stage kinds (fields beyond ``kind``):
 * ``reconstruction``: ``model``, ``data``, ``scenes``, ``max_frames``; output: the IS_recon figures;
 * ``evaluate``: ``data``, ``split``, ``models`` (label -> model name), ``horizons``, ``samples``,
   ``max_sequences``, ``batch_size``, ``speed_runs``, ``gifs``, ``paired`` ([[a, b], ...]: a minus b,
-  window by window); output: the results table (``results.md`` / ``.csv`` / ``.json``, ``paired.json``).
+  window by window); output: the results table (``results.md`` / ``.csv`` / ``.json``, ``paired.json``);
+* ``benchmark``: ``script`` (a file of ``benchmarks/``, relative to the repository that holds the
+  recipe folder), ``args``: runs ``python SCRIPT --json ARGS``; output: its JSON (speed figures are
+  the machine's: the report records the CPU and the time).
 
 The run ends with ``OUT/results.md`` and ``OUT/results.csv`` (every evaluation's table and paired
 differences, the reconstruction figures, each stage's time); ``--publish DIR`` copies them (and
@@ -50,7 +53,8 @@ from typing import Any, Callable, Mapping
 
 __all__ = ["load_recipe", "run_recipe", "RecipeError", "STAGE_KINDS"]
 
-STAGE_KINDS = ("synthetic_store", "recipe_stage", "train_vaegan", "train_lopr", "encode", "reconstruction", "evaluate")
+STAGE_KINDS = ("synthetic_store", "recipe_stage", "train_vaegan", "train_lopr", "encode", "reconstruction", "evaluate",
+               "benchmark")
 DONE = "stage.json"
 
 
@@ -83,6 +87,7 @@ def load_recipe(path: str | os.PathLike, size: str = "full") -> dict:
         if size not in sizes:
             raise RecipeError(f"{p}: no size {size!r} (sizes: full{''.join(', ' + s for s in sizes)})")
         data = _merge(data, sizes[size])
+    data["stages"] = {k: v for k, v in data["stages"].items() if v is not None}   # a size may drop stages
     data.setdefault("name", p.stem)
     data["_path"], data["_size"] = str(p.resolve()), size
     for name, st in data["stages"].items():
@@ -96,7 +101,7 @@ def load_recipe(path: str | os.PathLike, size: str = "full") -> dict:
 
 def _refs(obj: Any) -> set[str]:
     if isinstance(obj, str) and obj.startswith("@"):
-        return {obj[1:]}
+        return {obj[1:].split("/", 1)[0]}
     if isinstance(obj, dict):
         return set().union(*(_refs(v) for v in obj.values())) if obj else set()
     if isinstance(obj, list):
@@ -106,7 +111,8 @@ def _refs(obj: Any) -> set[str]:
 
 def _resolve(obj: Any, outputs: Mapping[str, Any]) -> Any:
     if isinstance(obj, str) and obj.startswith("@"):
-        return outputs[obj[1:]]
+        name, sep, sub = obj[1:].partition("/")
+        return f"{outputs[name]}/{sub}" if sep else outputs[name]
     if isinstance(obj, dict):
         return {k: _resolve(v, outputs) for k, v in obj.items()}
     if isinstance(obj, list):
@@ -209,9 +215,23 @@ def _evaluate(st: dict, out: Path) -> dict:
                       for lab, r in by.items()}}
 
 
+def _benchmark(st: dict, out: Path) -> dict:
+    import subprocess
+    import sys
+
+    script = Path(st["_repo"]) / st["script"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([st["_repo"], os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, str(script), "--json", *[str(a) for a in st.get("args", [])]],
+                       capture_output=True, text=True, env=env, cwd=st["_repo"])
+    (out / "stdout.txt").write_text(r.stdout + r.stderr)
+    if r.returncode:
+        raise RuntimeError(f"{script} failed (exit {r.returncode}); see {out / 'stdout.txt'}")
+    return json.loads(r.stdout)
+
+
 _KINDS: dict[str, Callable[[dict, Path], Any]] = {
     "synthetic_store": _synthetic_store, "train_vaegan": _train_vaegan, "train_lopr": _train_lopr,
-    "encode": _encode, "reconstruction": _reconstruction, "evaluate": _evaluate}
+    "encode": _encode, "reconstruction": _reconstruction, "evaluate": _evaluate, "benchmark": _benchmark}
 
 
 def _log(out: Path, message: str) -> None:
@@ -268,7 +288,7 @@ def _expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
 
 def _rename_refs(obj: Any, prefix: str) -> Any:
     if isinstance(obj, str) and obj.startswith("@"):
-        return "@" + prefix + obj[1:]
+        return "@" + prefix + obj[1:]      # (a sub-path stays behind the renamed stage)
     if isinstance(obj, dict):
         return {k: _rename_refs(v, prefix) for k, v in obj.items()}
     if isinstance(obj, list):
@@ -363,6 +383,7 @@ def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "ful
                     pending.insert(0, n)
                     break
                 resolved = _resolve({k: v for k, v in st.items() if k != "kind"}, outputs)
+                resolved["_repo"] = str(Path(recipe["_path"]).parents[1])
                 say(f"{n}: started ({st['kind']})")
                 running[pool.submit(_run_stage, st["kind"], resolved, str(out / n), threads)] = n
             if not running:
@@ -391,6 +412,22 @@ def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "ful
 
 def _fmt(v: float, digits: int = 2) -> str:
     return "n/a" if v is None or v != v else f"{v:.{digits}f}"
+
+
+def _flatten(obj: Any, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    if isinstance(obj, dict):
+        out: dict = {}
+        for k, v in obj.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: obj}
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return "" if v is None else str(v)
 
 
 def _report(recipe: dict, summary: dict, out: Path) -> None:
@@ -428,6 +465,21 @@ def _report(recipe: dict, summary: dict, out: Path) -> None:
                          f"{_fmt(o['is_fixed_frame'])} +- {_fmt(o['is_fixed_frame_sem'])} | {o['n_frames']} |")
             rows.append({"evaluation": n, "kind": "is_recon", "model": n, "reference": "", "horizon": "",
                          "mean": o["is_recon"], "sem": o["is_recon_sem"], "wins": "", "n": o["n_frames"]})
+        lines.append("")
+    bench = {n: s for n, s in stages.items() if s.get("kind") == "benchmark"}
+    if bench:
+        keys = []
+        flat = {n: _flatten(s["output"]) for n, s in bench.items()}
+        for f in flat.values():
+            keys += [k for k in f if k not in keys]
+        lines += ["## Benchmarks", "", "| figure | " + " | ".join(bench) + " |",
+                  "|---|" + "---:|" * len(bench)]
+        for k in keys:
+            lines.append(f"| {k} | " + " | ".join(_cell(flat[n].get(k)) for n in bench) + " |")
+            for n in bench:
+                if isinstance(flat[n].get(k), (int, float)):
+                    rows.append({"evaluation": n, "kind": "benchmark", "model": k, "reference": "", "horizon": "",
+                                 "mean": flat[n][k], "sem": "", "wins": "", "n": ""})
         lines.append("")
     lines += ["## Stages", "", "| stage | kind | time |", "|---|---|---:|"]
     for n, s in stages.items():

@@ -84,3 +84,15 @@ def test_synthetic_store_stage_and_recipe_errors(tmp_path):
         load_recipe(r)
     with pytest.raises(RecipeError, match="no size 'huge'"):
         load_recipe(REPO / "recipes" / "lopr_vs_fixed_frame.json", "huge")
+
+
+@pytest.mark.parametrize("name", [p.stem for p in RECIPES if p.stem not in ("lopr_vs_fixed_frame",
+                                                                             "conditioning_ablation")])
+def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
+    recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
+    stores = {"store": synth_store} if "store" in recipe["stages"] else {}
+    summary = run_recipe(REPO / "recipes" / f"{name}.json", tmp_path / name, size="tiny", stores=stores, jobs=0,
+                         say=lambda m: None)
+    assert all(s.get("output") is not None for s in summary["stages"].values())
+    assert (tmp_path / name / "results.md").read_text().startswith("# ")
+    assert list(csv.DictReader(open(tmp_path / name / "results.csv")))
