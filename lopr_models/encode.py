@@ -42,10 +42,12 @@ PARTIAL_PREFIX = ".partial-"
 
 def load_vaegan(spec: str | os.PathLike, device: Any = "cpu"):
     """A VAE-GAN in eval mode from any model name (a checkpoint, a run directory: its latest checkpoint,
-    EMA weights when it has them; or the registered name ``vaegan``: random init). Returns ``(model,
+    EMA weights when it has them; or a registered name, ``vaegan`` / ``vaegan_tiny``: random init). Returns ``(model,
     source)``: the checkpoint path, or ``registry:vaegan``."""
+    from .models.vaegan import VAEGAN
+
     model = load_model(spec, device=device)
-    if model.registry_name != "vaegan":
+    if not isinstance(model, VAEGAN):
         raise ValueError(f"{spec} holds a {model.registry_name!r} model, not a VAE-GAN")
     return model, getattr(model, "checkpoint_path", None) or f"registry:{model.registry_name}"
 

@@ -78,7 +78,7 @@ from torch import Tensor, nn
 from ..registry import register_model
 from .base import Predictor
 from .conditioning import ConditioningConfig, ConditioningEncoder
-from .vaegan import VAEGAN, VAEGANConfig
+from .vaegan import TINY_FIELDS as _VAEGAN_TINY, VAEGAN, VAEGANConfig
 
 __all__ = ["LOPRConfig", "LOPR", "KVCache", "CausalTransformer", "TokenEmbedding", "Dense", "sinusoidal_encoding",
            "count_parameters", "COND_INPUT_KEYS", "CONDITIONED_VARIANTS"]
@@ -435,7 +435,13 @@ def _register_variants(cls):
     return cls
 
 
+#: ``lopr_tiny``: configs/lopr_tiny.json's model on the ``vaegan_tiny`` latent space (tests, smoke runs).
+TINY_FIELDS = dict(d_model=48, n_heads=6, n_layers=2, n_layers_prior=2, n_layers_posterior=2, d_ff=96, dropout=0.0,
+                   s_dim=8, vaegan=VAEGANConfig(**_VAEGAN_TINY))
+
+
 @_register_variants
+@register_model("lopr_tiny", config=LOPRConfig, **TINY_FIELDS)
 @register_model("lopr_deterministic", config=LOPRConfig, stochastic=False)
 @register_model("lopr", config=LOPRConfig)
 class LOPR(Predictor):

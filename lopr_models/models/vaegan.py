@@ -287,6 +287,15 @@ class MultiScaleDiscriminator(nn.Module):
 # The model
 # --------------------------------------------------------------------------------------------------
 
+#: ``vaegan_tiny``: configs/vaegan_tiny.json's model (16 x 4 x 4 latent, about 0.2 M parameters) for
+#: tests and smoke runs; feature matching, since no LPIPS weights ship.
+TINY_FIELDS = dict(latent_channels=16, latent_size=4, base_channels=8, channel_mult=(1, 2, 2, 4, 4), blocks_per_level=1,
+                   norm_groups=4, disc_channels=8, disc_max_channels=32, disc_layers=2, disc_scales=2,
+                   loss=VAEGANLossConfig(beta=0.01, perceptual="feature_matching", adv_weight=0.05, r1_gamma=10.0,
+                                         r1_every=4))
+
+
+@register_model("vaegan_tiny", config=VAEGANConfig, **TINY_FIELDS)
 @register_model("vaegan", config=VAEGANConfig)
 class VAEGAN(nn.Module):
     """Encoder + decoder (+ discriminator) of one L-OGM frame; see the module docstring."""

@@ -239,8 +239,11 @@ class LOPRTask(TrainTask):
 
 def _init_from(model, m_cfg, source: str) -> None:
     """Copy every weight and buffer of the LOPR checkpoint ``source`` into ``model`` (same config)."""
+    from ..models import get_model_entry
+    from ..models.lopr import LOPR
+
     meta = read_checkpoint_config(source)
-    if meta.get("model") not in ("lopr", "lopr_deterministic"):
+    if not issubclass(get_model_entry(meta.get("model")).model_cls, LOPR):
         raise ValueError(f"train.init_weights: {source} is a {meta.get('model')!r} checkpoint, not LOPR")
     diffs = config_diff(meta["config"], config_to_dict(m_cfg), "model.")
     if diffs:
