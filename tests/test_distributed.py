@@ -109,14 +109,19 @@ def test_killed_distributed_run_resumes_to_the_uninterrupted_weights(synth_store
     assert [int(r["step"]) for r in rows] == list(range(1, steps + 1))
 
 
-def _engine_batches(task, workers: int, steps: int = 5) -> list:
+def _sampler(task, steps: int):
     from lopr_models.data.samplers import StepBatchSampler
+
+    return StepBatchSampler(len(task), task.epoch_order, task.config.batch_size, total_steps=steps,
+                            seed=task.config.seed)
+
+
+def _engine_batches(task, workers: int, steps: int = 5) -> list:
     from lopr_models.training import Trainer
 
     trainer = Trainer(None, "cpu")
     trainer.cfg, trainer.task = task.config, task
-    sampler = StepBatchSampler(len(task), task.epoch_order, task.config.batch_size, total_steps=steps,
-                               seed=task.config.seed)
+    sampler = _sampler(task, steps)
     return list(trainer._loader(sampler)) if workers else [task.fetch(items) for items in sampler]
 
 
@@ -143,6 +148,16 @@ def test_dataloader_workers_serve_the_batches_of_the_training_process(synth_stor
                                                   n_layers_posterior=1, d_ff=48, s_dim=4, vaegan=m_cfg))
     task = LOPRTask(lopr, LOPRTrainConfig(batch_size=4, num_workers=2), LOPRLossConfig(), ds)
     a, b = _engine_batches(task, 0), _engine_batches(task, 2)
+    # Workers of any start method: the fetcher and the order pickle without the model (spawn, as in
+    # a recipe's stage processes and the default of Python 3.14).
+    import pickle
+
+    from lopr_models.training.engine import _fetch, _TaskData
+    assert b"LOPR" not in pickle.dumps(task.fetcher()) and pickle.loads(pickle.dumps(task.epoch_order))(3).shape == (len(ds),)
+    spawn = torch.utils.data.DataLoader(_TaskData(task.fetcher(), len(task)), num_workers=1, collate_fn=_fetch,
+                                        batch_sampler=[items for items in _sampler(task, 2)],
+                                        multiprocessing_context="spawn")
+    assert all(torch.equal(x["latent"], y["latent"]) for x, y in zip(spawn, a))
     for x, y in zip(a, b):
         assert x.keys() == y.keys()
         for k in x:

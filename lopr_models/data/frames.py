@@ -30,7 +30,7 @@ from torch import Tensor
 
 from .index import NoScenesError, StoreIndex
 
-__all__ = ["FrameDataset", "frame_order", "augment_frames", "draw_frame_augmentations", "apply_frame_augmentations",
+__all__ = ["FrameDataset", "frame_order", "FrameBatches", "augment_frames", "draw_frame_augmentations", "apply_frame_augmentations",
            "AUGMENT_MODES"]
 
 #: augmentation modes: the set of transforms drawn uniformly per frame.
@@ -130,26 +130,41 @@ class FrameDataset:
         return str(self.stores[si]), name, int(self.frame_of[i])
 
 
-def frame_order(dataset: FrameDataset, seed: int, group_chunks: int = 8) -> "Callable[[int], np.ndarray]":
+class frame_order:  # noqa: N801  (used like a function: order = frame_order(ds, seed); order(epoch))
     """``order(epoch)``: every dataset index once, in chunk-grouped shuffled order (module docstring),
     a pure function of ``(seed, epoch)``. ``group_chunks``: chunks whose frames are shuffled together
-    (1: chunk by chunk; larger mixes scenes more within a batch at the cost of a larger cache)."""
-    if group_chunks < 1:
-        raise ValueError("group_chunks must be >= 1")
-    n = len(dataset)
-    keys = dataset.chunk_key(np.arange(n))
-    uniq, inverse = np.unique(keys, return_inverse=True)
+    (1: chunk by chunk; larger mixes scenes more within a batch at the cost of a larger cache).
+    Picklable (DataLoader workers of any start method)."""
 
-    def order(epoch: int) -> np.ndarray:
-        rng = np.random.default_rng([int(seed), int(epoch)])
-        chunk_perm = rng.permutation(len(uniq))
-        rank = np.empty(len(uniq), np.int64)
-        rank[chunk_perm] = np.arange(len(uniq))
-        group = rank[inverse] // group_chunks
-        tiebreak = rng.permutation(n)
+    def __init__(self, dataset: FrameDataset, seed: int, group_chunks: int = 8):
+        if group_chunks < 1:
+            raise ValueError("group_chunks must be >= 1")
+        self.n, self.seed, self.group_chunks = len(dataset), int(seed), int(group_chunks)
+        uniq, self.inverse = np.unique(dataset.chunk_key(np.arange(self.n)), return_inverse=True)
+        self.n_chunks = len(uniq)
+
+    def __call__(self, epoch: int) -> np.ndarray:
+        rng = np.random.default_rng([self.seed, int(epoch)])
+        chunk_perm = rng.permutation(self.n_chunks)
+        rank = np.empty(self.n_chunks, np.int64)
+        rank[chunk_perm] = np.arange(self.n_chunks)
+        group = rank[self.inverse] // self.group_chunks
+        tiebreak = rng.permutation(self.n)
         return np.lexsort((tiebreak, group)).astype(np.int64)   # groups in order, shuffled inside
 
-    return order
+
+class FrameBatches:
+    """``fetch(items)``: the ``(B, 1, H, W)`` float32 frames of ``[(index, epoch), ...]`` (picklable:
+    what a DataLoader worker runs)."""
+
+    def __init__(self, dataset: FrameDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __call__(self, items: list[tuple[int, int]]) -> Tensor:
+        return torch.from_numpy(self.dataset.read([i for i, _ in items]))[:, None]
 
 
 def draw_frame_augmentations(n: int, mode: str, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:

@@ -25,8 +25,8 @@ With a ``seed`` the code of item ``i`` in epoch ``e`` is a function of (seed, e,
 reproducible and resumable. A scene's latents are read once, on first use, and kept in memory as
 float32 (4 KiB per 64 x 4 x 4 frame: 1.4 GB for all 850 nuScenes scenes at 20 Hz).
 
-:class:`WindowSampler` yields shuffled indices epoch after epoch (a permutation per (seed, epoch))
-with a resumable cursor.
+Training serves windows through :class:`lopr_models.data.samplers.StepBatchSampler` (a permutation
+per (seed, epoch), indexed by the step) and :class:`WindowBatches`.
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ from torch.utils.data import Dataset
 from .augment import LOCATIONS, Augmentation, location_one_hot
 from .windows import OGMSequenceDataset
 
-__all__ = ["AUGMENT_MODES", "LatentWindowDataset", "WindowSampler", "latent_stats", "collate"]
+__all__ = ["AUGMENT_MODES", "LatentWindowDataset", "WindowBatches", "latent_stats", "collate"]
 
 AUGMENT_MODES = ("none", "reverse", "online")
 
@@ -199,6 +199,20 @@ class LatentWindowDataset(Dataset):
                 f"{len(self.scene_names)} scenes, augment={self.mode!r})")
 
 
+class WindowBatches:
+    """``fetch(items)``: the collated windows of ``[(index, epoch), ...]`` (the augmentation drawn for
+    that epoch); picklable, so DataLoader workers of any start method run it."""
+
+    def __init__(self, dataset: LatentWindowDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __call__(self, items: list[tuple[int, int]]) -> dict:
+        return collate([self.dataset.get(i, epoch=e) for i, e in items])
+
+
 def collate(items: Sequence[dict]) -> dict:
     """Stack tensors, keep lists of the rest."""
     out: dict[str, Any] = {}
@@ -206,46 +220,6 @@ def collate(items: Sequence[dict]) -> dict:
         vals = [it[k] for it in items]
         out[k] = torch.stack(vals) if isinstance(vals[0], torch.Tensor) else vals
     return out
-
-
-class WindowSampler:
-    """Indices ``0 .. n-1`` in a fresh permutation per epoch (``default_rng([seed, epoch])``); batches
-    continue across epoch boundaries. :meth:`next_batch` returns ``[(index, epoch), ...]``."""
-
-    def __init__(self, n: int, batch_size: int, seed: int = 0):
-        if n < 1 or batch_size < 1:
-            raise ValueError("need at least one window and batch_size >= 1")
-        self.n, self.batch_size, self.seed = int(n), int(batch_size), int(seed)
-        self.epoch, self.cursor = 0, 0
-        self._perm = self._permutation(0)
-
-    def _permutation(self, epoch: int) -> np.ndarray:
-        return np.random.default_rng([self.seed, epoch]).permutation(self.n)
-
-    @property
-    def steps_per_epoch(self) -> int:
-        return int(math.ceil(self.n / self.batch_size))
-
-    def next_batch(self) -> list[tuple[int, int]]:
-        out = []
-        while len(out) < self.batch_size:
-            if self.cursor >= self.n:
-                self.epoch += 1
-                self.cursor = 0
-                self._perm = self._permutation(self.epoch)
-            out.append((int(self._perm[self.cursor]), self.epoch))
-            self.cursor += 1
-        return out
-
-    def state_dict(self) -> dict:
-        return {"epoch": self.epoch, "cursor": self.cursor, "n": self.n, "seed": self.seed,
-                "batch_size": self.batch_size}
-
-    def load_state_dict(self, state: dict) -> None:
-        if int(state["n"]) != self.n:
-            raise ValueError(f"the run was trained on {state['n']} windows, the data now has {self.n}")
-        self.epoch, self.cursor = int(state["epoch"]), int(state["cursor"])
-        self._perm = self._permutation(self.epoch)
 
 
 def latent_stats(ds: LatentWindowDataset) -> tuple[torch.Tensor, torch.Tensor]:

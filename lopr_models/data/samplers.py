@@ -26,11 +26,15 @@ from torch.utils.data import Sampler
 __all__ = ["StepBatchSampler", "permutation_order"]
 
 
-def permutation_order(n: int, seed: int) -> Callable[[int], np.ndarray]:
-    """``order(epoch)``: a fresh permutation of ``0 .. n-1`` per epoch, ``default_rng([seed, epoch])``."""
-    def order(epoch: int) -> np.ndarray:
-        return np.random.default_rng([int(seed), int(epoch)]).permutation(int(n))
-    return order
+class permutation_order:  # noqa: N801  (used like a function: order = permutation_order(n, seed); order(epoch))
+    """``order(epoch)``: a fresh permutation of ``0 .. n-1`` per epoch, ``default_rng([seed, epoch])``
+    (picklable)."""
+
+    def __init__(self, n: int, seed: int):
+        self.n, self.seed = int(n), int(seed)
+
+    def __call__(self, epoch: int) -> np.ndarray:
+        return np.random.default_rng([self.seed, int(epoch)]).permutation(self.n)
 
 
 class StepBatchSampler(Sampler):

@@ -96,9 +96,13 @@ class TrainTask:
         """Permutation of the sample indices served in ``epoch`` (a function of the seed and epoch)."""
         raise NotImplementedError
 
-    def fetch(self, items: list[tuple[int, int]]) -> Any:
-        """The collated CPU batch of ``[(index, epoch), ...]`` (runs in DataLoader workers)."""
+    def fetcher(self) -> Callable[[list[tuple[int, int]]], Any]:
+        """A picklable callable: ``[(index, epoch), ...]`` -> the collated CPU batch. DataLoader workers
+        run it, so it must not hold the model (it is pickled to each worker)."""
         raise NotImplementedError
+
+    def fetch(self, items: list[tuple[int, int]]) -> Any:
+        return self.fetcher()(items)
 
     def to_device(self, batch: Any, step: int, micro: int, positions: np.ndarray) -> Any:
         """The batch on the training device (main process); ``positions`` are the micro-batch's
@@ -146,24 +150,24 @@ class _LossGraph(nn.Module):
         return phase.loss(batch, ctx)
 
 
-def _fetch(task_and_items):
-    return task_and_items
+def _fetch(batch):
+    return batch
 
 
 class _TaskData(torch.utils.data.Dataset):
-    """Map-style view of a task for the DataLoader: one fetch per micro-batch (``__getitems__``)."""
+    """Map-style view of a task's fetcher for the DataLoader: one fetch per micro-batch (``__getitems__``)."""
 
-    def __init__(self, task: TrainTask):
-        self.task = task
+    def __init__(self, fetch: Callable, n: int):
+        self.fetch, self.n = fetch, int(n)
 
     def __len__(self) -> int:
-        return len(self.task)
+        return self.n
 
     def __getitems__(self, items: list[tuple[int, int]]):
-        return self.task.fetch(items)
+        return self.fetch(items)
 
     def __getitem__(self, item):
-        return self.task.fetch([item])
+        return self.fetch([item])
 
 
 class Precision:
@@ -355,7 +359,8 @@ class Trainer:
         kw = dict(persistent_workers=True, prefetch_factor=self.cfg.prefetch_factor) if workers > 0 else {}
         # A generator of its own: the loader's base seed must not consume the global RNG (dropout's).
         gen = torch.Generator().manual_seed(self.cfg.seed)
-        return torch.utils.data.DataLoader(_TaskData(self.task), batch_sampler=sampler, num_workers=workers,
+        return torch.utils.data.DataLoader(_TaskData(self.task.fetcher(), len(self.task)), batch_sampler=sampler,
+                                           num_workers=workers,
                                            collate_fn=_fetch, pin_memory=self.device.type == "cuda",
                                            generator=gen, **kw)
 

@@ -131,12 +131,6 @@ def check_latents_match(vaegan, ds, tol: float = 5e-3) -> None:
                          "wrote them")
 
 
-def _collate(items: Sequence[dict]) -> dict:
-    from ..data.latents import collate
-
-    return collate(items)
-
-
 class LOPRTask(TrainTask):
     """The LOPR family (module docstring): one phase, the negative ELBO (plus the optional decoded term)."""
 
@@ -160,8 +154,10 @@ class LOPRTask(TrainTask):
     def epoch_order(self, epoch: int) -> np.ndarray:
         return self._order(epoch)
 
-    def fetch(self, items: list[tuple[int, int]]) -> dict:
-        return _collate([self.dataset.get(i, epoch=e) for i, e in items])
+    def fetcher(self):
+        from ..data.latents import WindowBatches
+
+        return WindowBatches(self.dataset)
 
     def to_device(self, batch: dict, step: int, micro: int, positions: np.ndarray) -> dict:
         return batch            # tensors move inside the loss (their dtypes differ per key)

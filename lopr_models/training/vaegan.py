@@ -117,8 +117,10 @@ class VAEGANTask(TrainTask):
     def epoch_order(self, epoch: int) -> np.ndarray:
         return self._order(epoch)
 
-    def fetch(self, items: list[tuple[int, int]]) -> torch.Tensor:
-        return torch.from_numpy(self.dataset.read([i for i, _ in items]))[:, None]
+    def fetcher(self):
+        from ..data.frames import FrameBatches
+
+        return FrameBatches(self.dataset)
 
     def to_device(self, batch: torch.Tensor, step: int, micro: int, positions: np.ndarray) -> torch.Tensor:
         from ..data.frames import apply_frame_augmentations, draw_frame_augmentations
