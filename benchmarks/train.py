@@ -13,6 +13,12 @@ first ``--warmup`` steps (worker start-up, first-touch allocations) are left out
   waits for data);
 * ``sec_per_step``: the median step time.
 
+* ``train_gflop_per_sample``: floating-point work of one training step (forward and backward of every
+  phase but the VAE-GAN's lazy R1, multiply-add = 2 FLOPs, ``torch.utils.flop_counter.FlopCounterMode``) per sample: with a
+  device's sustained rate it bounds the GPU's step time (docs/training.md projects an epoch from it);
+* ``fetch_samples_per_s``: the family's batch fetcher alone in one process (what one DataLoader
+  worker delivers), so the workers a GPU needs follow from its step rate.
+
 The DDP case reports ``ddp_ranks``, ``ddp_samples_per_s`` (global batch / rank 0's median step time)
 and the one-process figure of the same configuration at the same global batch.
 
@@ -77,6 +83,62 @@ def figures(run: Path, batch: int, warmup: int) -> dict:
     med = statistics.median(sec)
     return {"samples_per_s": batch / med, "sec_per_step": med, "data_wait_fraction": sum(wait) / sum(sec),
             "timed_steps": len(rows), "batch_size": batch}
+
+
+def work_and_fetch(task, batch: int, device: str, batches: int = 8) -> dict:
+    """FLOPs of one training step per sample, and the fetcher's rate in this process."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from lopr_models.data.samplers import StepBatchSampler
+    from lopr_models.training import Trainer
+
+    sampler = StepBatchSampler(len(task), task.epoch_order, batch, total_steps=batches + 1, seed=task.config.seed)
+    items = list(sampler)
+    t0 = time.perf_counter()
+    fetched = [task.fetch(it) for it in items[1:]]      # the first fetch (cold caches) is not timed
+    rate = batch * len(fetched) / (time.perf_counter() - t0)
+    trainer = Trainer(None, device).attach(task)
+    x = task.to_device(fetched[0], 0, 0, sampler.positions(0, 0))
+    # Step 1: not a lazy-R1 step of the VAE-GAN (FlopCounterMode cannot follow R1's autograd.grad; R1
+    # runs every r1_every-th step, so the figure slightly under-counts the VAE-GAN's average step).
+    with FlopCounterMode(display=False) as fc:
+        trainer.step_batch(x, 1)
+    return {"train_gflop_per_sample": fc.get_total_flops() / 1e9 / batch, "fetch_samples_per_s": rate}
+
+
+def vaegan_work(store: Path, config: Path, batch: int, device: str) -> dict:
+    import dataclasses
+
+    import torch
+
+    from lopr_models import create_model
+    from lopr_models.data.frames import FrameDataset
+    from lopr_models.training import VAEGANTask, load_vaegan_config
+
+    m, t = load_vaegan_config(config)
+    m = dataclasses.replace(m, loss=dataclasses.replace(m.loss, perceptual="feature_matching"))
+    torch.manual_seed(0)
+    task = VAEGANTask(create_model("vaegan", config=m, device=device), dataclasses.replace(t, batch_size=batch),
+                      FrameDataset(store, cache_chunks=2 * t.group_chunks))
+    return work_and_fetch(task, batch, device)
+
+
+def lopr_work(store: Path, latents: Path, vaegan: Path, batch: int, device: str) -> dict:
+    import dataclasses
+
+    import torch
+
+    from lopr_models import create_model, load_checkpoint
+    from lopr_models.data.latents import LatentWindowDataset
+    from lopr_models.models.lopr import LOPRConfig
+    from lopr_models.training import LOPRTask, load_lopr_config
+
+    fields, loss, train = load_lopr_config(LOPR_PAPER)
+    vae = load_checkpoint(vaegan)
+    torch.manual_seed(0)
+    model = create_model("lopr", config=LOPRConfig(**fields, vaegan=vae.config), device=device)
+    ds = LatentWindowDataset(latents, store, augment=train.augment, seed=0)
+    return work_and_fetch(LOPRTask(model, dataclasses.replace(train, batch_size=batch), loss, ds), batch, device)
 
 
 def vaegan_case(store: Path, work: Path, config: Path, workers: int, steps: int, batch: int, device: str,
@@ -161,13 +223,19 @@ def main(argv=None) -> dict:
                 t0 = time.perf_counter()
                 if case == "vaegan_tiny":
                     res = vaegan_case(store, work, VAEGAN_TINY, workers, a.steps, 8, a.device, a.warmup)
+                    if workers == 0:
+                        res.update(vaegan_work(store, VAEGAN_TINY, 8, a.device))
                 elif case == "vaegan_paper":
                     res = vaegan_case(store, work, VAEGAN_PAPER, workers, paper_steps, 8, a.device, a.warmup)
+                    if workers == 0:
+                        res.update(vaegan_work(store, VAEGAN_PAPER, 8, a.device))
                 elif case == "lopr_paper":
                     if "lopr_latents" not in out:
                         lat, ck = paper_latents(store, work)
                         out["lopr_latents"] = str(lat)
                     res = lopr_case(store, lat, ck, work, workers, paper_steps * 2, 16, a.device, a.warmup)
+                    if workers == 0:
+                        res.update(lopr_work(store, lat, ck, 16, a.device))
                 else:
                     res = ddp_case(store, work, a.steps, 8, a.warmup, a.threads)
                     res["one_process_samples_per_s"] = out["cases"].get("vaegan_tiny_workers0", {}).get("samples_per_s")
