@@ -204,11 +204,10 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
 def read_checkpoint_config(path: str | os.PathLike) -> dict:
     """The parsed ``config.json`` of a checkpoint (or of a run directory's latest one), after checking
     its format."""
+    from .jsonfile import read_json
+
     f = resolve_checkpoint(path) / CONFIG_FILE
-    try:
-        meta = json.loads(f.read_text())
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{f}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    meta = read_json(f, "checkpoint config", CheckpointError)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{f} is not a {FORMAT} file")
     version = meta.get("format_version")

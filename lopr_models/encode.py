@@ -2,22 +2,14 @@
 
 :func:`encode_store` runs a trained VAE-GAN's encoder over every frame of an L-OGM store and writes
 the posterior parameters to a *latent store* aligned frame by frame with the source, so that
-predictors train in the latent space without running the encoder::
-
-    /                        attrs: schema "lopr_models.latents", schema_version, checkpoint,
-                                    checkpoint_model, checkpoint_config, source_store,
-                                    source_schema_version, grid, latent_shape, dtype, created_by
-    /scenes/<scene name>/    attrs: n_frames, rate_hz, source_scene, complete
-        mu        (time, channel, h, w)   float16 / float32   posterior mean
-        logvar    (time, channel, h, w)   float16 / float32   posterior log-variance
-        timestamp (time,)                 int64               copied from the source (microseconds)
+predictors train in the latent space without running the encoder (the schema is in
+:mod:`lopr_models.data.latent_store`).
 
 Frame ``t`` of ``scenes/<name>/mu`` is the encoding of frame ``t`` of the source scene ``<name>``
 (every store frame, at the store's rate). Scenes are written atomically like :mod:`ogmkit.store`
 does (under ``scenes/.partial-<name>``, renamed when complete); a scene already complete with the
 right frame count is skipped, so an interrupted ``lopr encode`` resumes. With the KL term off
-(variants ``recon`` and ``recon_adv``) ``logvar`` is untrained and meaningless. The schema and the
-reader are in :mod:`lopr_models.data.latent_store`.
+(variants ``recon`` and ``recon_adv``) ``logvar`` is untrained and meaningless.
 """
 from __future__ import annotations
 

@@ -73,13 +73,13 @@ def _merge(base: Any, over: Any) -> Any:
 
 def load_recipe(path: str | os.PathLike, size: str = "full") -> dict:
     """The recipe at ``path`` with the overrides of ``size`` merged in (``full``: none), checked."""
+    from .jsonfile import read_json
+
     p = Path(path)
     try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise RecipeError(f"recipe {p} does not exist") from None
-    except json.JSONDecodeError as e:
-        raise RecipeError(f"{p}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        data = read_json(p, "recipe", RecipeError)
+    except FileNotFoundError as e:
+        raise RecipeError(str(e)) from None
     if not isinstance(data, dict) or not isinstance(data.get("stages"), dict) or not data["stages"]:
         raise RecipeError(f"{p}: a recipe is a JSON object with a non-empty 'stages' object")
     sizes = data.pop("sizes", {}) or {}

@@ -34,37 +34,10 @@ of distinct camera frames the observed frames point to (one chunk per camera fra
 opened lazily in the process that reads (a pid check; zarr handles are dropped when the dataset is
 pickled to a DataLoader worker), so ``num_workers > 0`` needs no ``worker_init_fn``.
 
-Augmentations (:class:`Augmentation`, code ``c`` in 0..15, one-hot of length 16)::
-
-    c = 8 * reverse + 4 * mirror + rot
-
-    rot      0..3: ``rot`` quarter turns counter-clockwise in the ego frame about the grid centre
-             ((x, y) -> (-y, x) per turn: forward becomes left), i.e. ``np.rot90(grid, rot)`` on the
-             (y, x) image axes;
-    mirror   0/1: left-right mirror, y -> -y (columns reversed), applied *before* the rotation;
-    reverse  0/1: time reversal of the whole window (frame i <- frame T - 1 - i). The observed part
-             then is the last ``observed`` frames of the original, backwards, and the trajectory is
-             recomputed from the poses relative to the new current frame (the ego drives backwards).
-
-    code  name              code  name
-    0     identity          8     reverse
-    1     rot90             9     reverse+rot90
-    2     rot180            10    reverse+rot180
-    3     rot270            11    reverse+rot270
-    4     mirror            12    reverse+mirror
-    5     mirror+rot90      13    reverse+mirror+rot90
-    6     mirror+rot180     14    reverse+mirror+rot180
-    7     mirror+rot270     15    reverse+mirror+rot270
-
-The spatial part is the linear map ``M = R^rot F^mirror`` of ego (x, y) about the grid centre, which
-must be the ego origin: mirror needs a grid centred in y, rotations a centred grid, and 90 / 270
-degree turns a square one (:func:`supported_augmentations`). It is applied consistently: OGM and map
-rasters are flipped / rotated, trajectory points are mapped ``p -> M p``, poses conjugated ``P -> M P
-M^-1`` (still rigid), so a trajectory point lands in the augmented grid's cell that holds what the
-original cell held. Cameras are *not* transformed (mirroring a camera image would need its views
-swapped and re-projected); with time reversal they are the images of the new observed frames. A
-model that uses cameras should be told through the ``augmentation`` one-hot, or trained with
-spatial augmentations off. :func:`invert_augmentation` undoes :func:`apply_augmentation` exactly.
+Augmentations: the 16 codes of :mod:`lopr_models.data.augment` (mirror, rotations, time reversal),
+applied consistently to OGMs, maps, trajectory and poses; cameras are *not* transformed (with time
+reversal they are the images of the new observed frames), so a model that uses cameras should be
+told through the ``augmentation`` one-hot, or trained with spatial augmentations off.
 """
 from __future__ import annotations
 

@@ -2,7 +2,6 @@
 file, extended by each family) and the config-file helpers the families use."""
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -95,13 +94,10 @@ def read_config_file(path: str | os.PathLike | None, sections: tuple[str, ...]) 
     Errors name the file: JSON syntax (line and column), not an object, unknown sections."""
     if path is None:
         return {}
+    from ..jsonfile import read_json
+
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"config file {p} does not exist") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    data = read_json(p, "config file")
     if not isinstance(data, dict):
         raise ValueError(f"{p}: a config file is a JSON object")
     data = strip_comments(data)
