@@ -198,3 +198,17 @@ def test_gradient_accumulation_equals_the_full_batch(synth_store, latents, vaega
     acc = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "b", cfg, device="cpu", progress=False,
                      train_overrides={"accumulate": 2})
     assert _max_diff(_params(one["checkpoint"]), _params(acc["checkpoint"])) < 1e-5
+
+
+def test_compiled_and_bfloat16_training_steps_run(synth_store, latents, vaegan_ckpt, tmp_path):
+    """torch.compile of the training graph (the eager backend: no C++ toolchain needed) gives the
+    uncompiled weights; CPU bfloat16 autocast trains with finite losses."""
+    cfg = _lopr_cfg(tmp_path, steps=2)
+    plain = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "a", cfg, device="cpu", progress=False)
+    comp = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "b", cfg, device="cpu", progress=False,
+                      train_overrides={"compile": True, "compile_backend": "eager"})
+    assert _max_diff(_params(plain["checkpoint"]), _params(comp["checkpoint"])) < 1e-6
+    bf = train_lopr(synth_store, latents, vaegan_ckpt, tmp_path / "c", cfg, device="cpu", progress=False,
+                    train_overrides={"amp_dtype": "bfloat16"})
+    # (the zero-initialised residual head keeps the first losses equal; the gradients differ)
+    assert np.isfinite(bf["last"]["total"]) and bf["last"]["grad_norm"] != plain["last"]["grad_norm"]
