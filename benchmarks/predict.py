@@ -86,14 +86,15 @@ CONDITIONING = {
 }
 
 
-def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none"):
+def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none", size: str = "paper"):
     from lopr_models import create_model
-    from lopr_models.models.lopr import LOPRConfig
+    from lopr_models.models.lopr import TINY_FIELDS, LOPRConfig
 
     torch.manual_seed(0)
     name = "lopr" if stochastic else "lopr_deterministic"
+    fields = {k: v for k, v in TINY_FIELDS.items() if k != "vaegan"} if size == "tiny" else {}
     model = create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg,
-                                                   conditioning=CONDITIONING[conditioning]))
+                                                   conditioning=CONDITIONING[conditioning], **fields))
     with torch.no_grad():                      # a moving roll-out (the head is zero-initialised)
         model.out_head.weight.normal_(0, 0.02)
     if vae_model is not None:
@@ -192,8 +193,8 @@ def count_gflop(fn) -> float:
 
 
 def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
-    stoch = build(True, vae_cfg, vae_model, device, args.conditioning)
-    det = build(False, vae_cfg, vae_model, device, args.conditioning)
+    stoch = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr)
+    det = build(False, vae_cfg, vae_model, device, args.conditioning, args.lopr)
     g = torch.Generator(device=device)
     obs = torch.rand(1, 5, 128, 128, generator=torch.Generator().manual_seed(0)).to(device)
     cond = conditioning_inputs(args.conditioning, device)
@@ -270,6 +271,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", action="store_true", help="print one JSON object (and nothing else on stdout)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ap.add_argument("--vaegan", default="paper", help="paper | tiny | a VAE-GAN checkpoint directory")
+    ap.add_argument("--lopr", default="paper", choices=("paper", "tiny"),
+                    help="the transformer's size: paper (default) or the lopr_tiny variant (smoke runs)")
     ap.add_argument("--runs", type=int, default=5, help="timed runs per case (after one warm-up)")
     ap.add_argument("--max-seconds", type=float, default=30.0, help="stop a case's runs after this much time")
     ap.add_argument("--device", default="auto", help="auto (CPU, and CUDA when available) | cpu | cuda")
