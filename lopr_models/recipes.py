@@ -333,17 +333,25 @@ class _InProcess:
 
 def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "full", jobs: int = 1,
                threads: int = 1, reuse: Mapping[str, str] | None = None, stores: Mapping[str, str] | None = None,
-               publish: str | os.PathLike | None = None, say: Callable[[str], None] = print) -> dict:
+               publish: str | os.PathLike | None = None, only: list[str] | None = None,
+               say: Callable[[str], None] = print) -> dict:
     """Run (or resume) the recipe at ``path`` in ``out``; see the module docstring.
 
     ``jobs``: stages at a time, each in a process of its own (0: one at a time in this process).
     ``stores``: stage name -> an existing output to use instead of running the stage (e.g. a store the
-    tests already built). Returns the summary written to ``out/summary.json``.
+    tests already built). ``only``: run just these stages and what they need (the report then covers
+    what is done). Returns the summary written to ``out/summary.json``.
     """
     recipe = load_recipe(path, size)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stages = _expand(recipe, dict(reuse or {}))
+    if only:
+        unknown = [n for n in only if n not in stages]
+        if unknown:
+            raise RecipeError(f"{recipe['_path']}: no stage {unknown} (stages: {', '.join(stages)})")
+        keep = {m for n in only for m in _closure(stages, n)}
+        stages = {n: st for n, st in stages.items() if n in keep}
     outputs: dict[str, Any] = {}
     info: dict[str, dict] = {}
     for name, value in (stores or {}).items():

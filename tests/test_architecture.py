@@ -130,7 +130,8 @@ def test_manifests_are_package_data():
 
 
 def test_ogmkit_imports_and_builds_without_torch(synth_nuscenes, tmp_path):
-    """torch made unimportable (a meta-path finder that refuses it): the ogmkit CLI imports and builds."""
+    """torch made unimportable (a meta-path finder that refuses it): the ogmkit CLI imports and builds;
+    the lopr CLI says in one line that it needs the models extra."""
     code = f"""
 import sys
 
@@ -147,6 +148,9 @@ r = CliRunner().invoke(ogmkit.cli.main.app, ["build", "nuscenes", "--dataroot", 
                        "--no-cameras", "--no-maps", "--workers", "1"])
 assert r.exit_code == 0, r.output
 assert "torch" not in sys.modules, "torch was imported"
+import lopr_models.cli
+r = CliRunner().invoke(lopr_models.cli.app, ["list"])
+assert r.exit_code == 2 and "needs torch" in r.output, r.output
 try:
     import torch  # noqa: F401
 except ImportError:

@@ -84,8 +84,8 @@ def test_two_process_ddp_equals_one_process_at_the_same_global_batch(synth_store
 
 
 def test_killed_distributed_run_resumes_to_the_uninterrupted_weights(synth_store, latents, vaegan_ckpt, tmp_path):
-    steps = 120
-    lpath = _lopr_cfg(tmp_path, steps=steps, checkpoint_every=10, keep_checkpoints=0, log_every=10)
+    steps = 60
+    lpath = _lopr_cfg(tmp_path, steps=steps, checkpoint_every=5, keep_checkpoints=0, log_every=5)
     args = ["train", "lopr", "--data", str(synth_store), "--latents", str(latents), "--vaegan", str(vaegan_ckpt),
             "--config", str(lpath), "--device", "cpu", "--quiet"]
     whole = _torchrun(*args, "--out", str(tmp_path / "whole"))

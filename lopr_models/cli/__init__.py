@@ -23,6 +23,16 @@ from .train import train_app
 app = typer.Typer(help="lopr: train and evaluate L-OGM forecasting models.", no_args_is_help=True)
 
 
+@app.callback()
+def _needs_torch() -> None:
+    """Every command needs torch (the "models" extra); say so in one line when it is missing."""
+    try:
+        import torch  # noqa: F401  (every command imports it anyway)
+    except ImportError:
+        from .options import fail
+        fail("lopr_models needs torch: install it (pip install torch), then pip install 'ogmkit[models]'")
+
+
 @app.command()
 def version():
     """Print the lopr_models version."""

@@ -23,6 +23,8 @@ def run(
     threads: Annotated[int, typer.Option("--threads", min=1, help="torch threads per stage.")] = 1,
     from_: Annotated[Optional[list[str]], typer.Option(
         "--from", help="NAME=DIR: take the stages of recipe NAME from its finished run in DIR (repeatable).")] = None,
+    stage: Annotated[Optional[list[str]], typer.Option(
+        "--stage", help="Run only this stage and the stages it needs (repeatable).")] = None,
     publish: Annotated[Optional[Path], typer.Option(
         "--publish", help="Copy results.md, results.csv and summary.json here (e.g. docs/results/NAME).")] = None,
 ):
@@ -37,7 +39,7 @@ def run(
         reuse[name] = d
     try:
         run_recipe(recipe, out, size=size, jobs=jobs, threads=threads, reuse=reuse, publish=publish,
-                   say=lambda m: typer.echo(m, err=True))
+                   only=stage or None, say=lambda m: typer.echo(m, err=True))
     except RecipeError as e:
         fail(str(e))
     typer.echo((out / "results.md").read_text())
