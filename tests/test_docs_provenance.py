@@ -29,8 +29,8 @@ def _tables(lines: list[str]) -> list[tuple[int, int]]:
 def test_every_table_of_figures_names_its_recipe(doc):
     lines = (REPO / doc).read_text().splitlines()
     for a, b in _tables(lines):
-        if not any(NUMBER.search(ln) for ln in lines[a:b]):
-            continue                                    # a table of names or settings, not of figures
+        if not any(NUMBER.search(ln) for ln in lines[a:b]) or lines[a].split("|")[1].strip() == "field":
+            continue                                    # a table of names or of settings, not of figures
         context = "\n".join(lines[max(0, a - LOOK_BACK):a] + lines[b:b + LOOK_AHEAD])
         assert re.search(r"recipes/[a-z_]+\.json", context), f"{doc}:{a + 1}: a table of figures without its recipe"
 
