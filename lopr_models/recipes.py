@@ -449,6 +449,8 @@ def _report(recipe: dict, summary: dict, out: Path) -> None:
              f"Recipe `{Path(recipe['_path']).name}` (size `{summary['size']}`). {recipe.get('about', '')}".strip(), ""]
     rows = []
     for name in rep.get("evaluations", [n for n, s in stages.items() if s.get("kind") == "evaluate"]):
+        if name not in stages:            # not run in this session (--stage)
+            continue
         res = stages[name]["output"]
         lines += [f"## {name}", "", Path(res["results"]).read_text().split("\n", 2)[2].strip(), ""]
         if res["paired"]:
