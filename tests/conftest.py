@@ -61,7 +61,7 @@ def vaegan_ckpt(tmp_path_factory) -> Path:
     """An untrained tiny VAE-GAN checkpoint (seed 0; the mechanics do not need a trained one)."""
     import torch
 
-    from lopr_models import checkpoint as CK, models as MZ, registry as R
+    from lopr_models import checkpoint as CK, models as MZ
 
     torch.manual_seed(0)
     v = MZ.create_model("vaegan", config=tiny_vaegan_config())

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +14,8 @@ import torch
 from typer.testing import CliRunner
 
 from conftest import tiny_vaegan_config
-from lopr_models import checkpoint as CK, models as MZ, registry as R
+from lopr_models import checkpoint as CK, models as MZ
 from lopr_models.cli import app as lopr_app
-from lopr_models.encode import encode_store
 from lopr_models.data.latents import LatentWindowDataset, latent_stats
 from lopr_models.data.samplers import StepBatchSampler, permutation_order
 from lopr_models.models.lopr import LOPR, LOPRConfig, sinusoidal_encoding
@@ -496,105 +494,6 @@ def test_train_cli(synth_store, latents, vaegan_ckpt, tmp_path):
     assert r.exit_code == 2 and "does not exist" in r.output
 
 
-# ------------------------------------------------------------------------------------------------
-# Slow: the recipe of docs/lopr.md (synthetic store -> VAE-GAN -> latents -> LOPR -> lopr eval)
-# ------------------------------------------------------------------------------------------------
-
-#: The synthetic store of the recipe: 120 scenes x 10 s at 20 Hz (scene index % 5 == 4 is val: 24 val
-#: scenes, 96 train scenes). Fewer scenes gave dynamics that did not generalise to the held-out scenes
-#: (docs/lopr.md, "The synthetic recipe": 8 and 48 train scenes measured).
-RECIPE_STORE = {"n_scenes": 120, "seconds": 10.0, "seed": 7}
-#: The VAE-GAN trains on the train scenes among the first RECIPE_VAEGAN_SCENES (48 of synth-0000 ..
-#: synth-0059; scenes are generated from per-index seeds, so these equal the 60-scene store's): its
-#: 2000 steps see 16000 frames, fewer than the 9600 frames of those scenes seen twice.
-RECIPE_VAEGAN_SCENES = 60
-#: The VAE-GAN of the recipe: a 16 x 16 x 16 latent (three halvings). The paper's 64 x 4 x 4 latent
-#: does not reconstruct the synthetic maps' thin structures within a CPU budget (a 16 x 8 x 8 one
-#: reached IS_recon 13.8 after 1500 steps, 18 min, against 3.9 for the fixed frame at k = 1). Fewer
-#: channels at 16 x 16 reconstruct worse after the same 1000 steps: IS_recon 3.14 (16 channels), 3.40
-#: (8), 4.47 (4), against 3.81 for the fixed frame at k = 1 (docs/lopr.md). Its reconstruction is the
-#: floor of every LOPR forecast: 2000 steps instead of 1000 took IS_recon from 3.14 to 1.65 and the
-#: stochastic LOPR below the fixed frame (docs/lopr.md, "Measured in session 4").
-RECIPE_VAEGAN = {
-    "model": {"latent_channels": 16, "latent_size": 16, "base_channels": 16, "channel_mult": [1, 2, 4],
-              "norm_groups": 8, "disc_channels": 16, "disc_max_channels": 64, "disc_layers": 2, "disc_scales": 2},
-    "variant": "recon_kl_adv",
-    "loss": {"beta": 0.001, "adv_weight": 0.01, "r1_every": 8, "perceptual": "feature_matching"},
-    "train": {"steps": 2000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 250,
-              "image_every": 500, "log_every": 50, "keep_checkpoints": 2},
-}
-RECIPE_LOPR = {
-    "model": {"patch_grid": 2, "d_model": 132, "n_heads": 6, "n_layers": 3, "n_layers_prior": 3,
-              "n_layers_posterior": 3, "d_ff": 528, "s_dim": 32, "dropout": 0.1, "residual": True},
-    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 1, "anneal_steps": 1000},
-    "train": {"steps": 4000, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
-              "augment": "reverse", "checkpoint_every": 500, "image_every": 1000, "log_every": 50,
-              "keep_checkpoints": 2},
-}
-#: val windows scored (evenly spread over the val windows), best of RECIPE_SAMPLES.
-RECIPE_WINDOWS = 30
-RECIPE_SAMPLES = 10
-
-
-def run_recipe(work: Path, say=print) -> dict:
-    """The recipe; every stage resumes / skips what ``work`` already holds (set LOPR_RECIPE_DIR to keep
-    it between runs). Returns the figures (best-of-10 IS 5 -> 15 on the val split, RECIPE_WINDOWS
-    windows) of ``lopr``, ``lopr_deterministic``, ``vaegan_fixed_frame`` (a LOPR with its zero-initialised
-    residual head, untrained: decode(encode(last observed frame))) and ``fixed_frame``."""
-    from ogmkit.build import BuildConfig, build_store
-    from ogmkit.sources.base import SourceSpec
-    from ogmkit.synth.write_nuscenes import SynthConfig, generate
-
-    from lopr_models.evaluation.reconstruction import reconstruction_is
-    from lopr_models.evaluation import evaluate, paired_difference
-    from lopr_models.training import train_vaegan
-
-    work.mkdir(parents=True, exist_ok=True)
-    times = {}
-    t0 = time.perf_counter()
-    store = work / "data.zarr"
-    if not (store / "zarr.json").exists():
-        generate(work / "nuscenes", SynthConfig(**RECIPE_STORE, cameras=False))
-        build_store(SourceSpec("nuscenes", str(work / "nuscenes"), "v1.0-synth"), store, BuildConfig())
-    times["store_s"] = time.perf_counter() - t0
-    say(f"store: {times['store_s']:.0f} s")
-    for name, cfg in (("vaegan.json", RECIPE_VAEGAN), ("lopr.json", RECIPE_LOPR)):
-        (work / name).write_text(json.dumps(cfg, indent=2))
-    t0 = time.perf_counter()
-    vae = train_vaegan(store, work / "vaegan", work / "vaegan.json", device="cpu", split="train", progress=False,
-                       scenes=[f"synth-{i:04d}" for i in range(RECIPE_VAEGAN_SCENES)])
-    times["vaegan_s"] = time.perf_counter() - t0
-    rec = reconstruction_is(vae["checkpoint"], store, scenes=["synth-0004"], max_frames=40)
-    say(f"VAE-GAN: {times['vaegan_s']:.0f} s, IS_recon {rec['is_recon']:.2f} (fixed frame at k=1: "
-        f"{rec['is_fixed_frame']:.2f})")
-    t0 = time.perf_counter()
-    encode_store(vae["checkpoint"], store, work / "latents.zarr", dtype="float32")   # skips encoded scenes
-    times["encode_s"] = time.perf_counter() - t0
-    ckpts = {}
-    for name, stochastic, steps in (("lopr", True, None), ("lopr_deterministic", False, None),
-                                    ("vaegan_fixed_frame", False, 0)):
-        t0 = time.perf_counter()
-        s = train_lopr(store, work / "latents.zarr", vae["checkpoint"], work / name, work / "lopr.json",
-                       model_config={"stochastic": stochastic}, split="train", device="cpu", progress=False,
-                       steps=steps)
-        times[f"{name}_s"] = time.perf_counter() - t0
-        ckpts[name] = s["checkpoint"]
-        say(f"{name}: {times[f'{name}_s']:.0f} s ({s['sec_per_step']:.3f} s/step)")
-    names = ["lopr", "lopr_deterministic", "vaegan_fixed_frame", "fixed_frame"]
-    t0 = time.perf_counter()
-    res = evaluate(store, "val", [ckpts[n] for n in names[:3]] + ["fixed_frame"], horizons=(15,),
-                   samples=RECIPE_SAMPLES, max_sequences=RECIPE_WINDOWS, batch_size=4, speed_runs=1)
-    times["eval_s"] = time.perf_counter() - t0
-    out = {"is_5_15": {n: r.horizons[15].is_mean for n, r in zip(names, res)},
-           "is_5_15_sem": {n: r.horizons[15].is_sem for n, r in zip(names, res)},
-           "is_curve": {n: [round(float(v), 2) for v in r.horizons[15].is_curve_mean] for n, r in zip(names, res)},
-           "lopr_minus_fixed_frame": paired_difference(res[0].horizons[15], res[3].horizons[15]),
-           "windows": res[0].horizons[15].n_sequences, "is_recon": rec["is_recon"],
-           "is_recon_fixed_frame": rec["is_fixed_frame"], "times": times}
-    say(json.dumps(out, indent=2))
-    return out
-
-
 def test_recipe_l1_reconstruction_term():
     """The recipe's ``loss.recon = "l1"``: the per-number mean absolute error (KL term unchanged)."""
     g = torch.Generator().manual_seed(0)
@@ -607,13 +506,19 @@ def test_recipe_l1_reconstruction_term():
         LOPRLossConfig(recon="huber")
 
 
+# ------------------------------------------------------------------------------------------------
+# Slow: the recipe of docs/lopr.md (recipes/lopr_vs_fixed_frame.json, about 2 h on 2 cores)
+# ------------------------------------------------------------------------------------------------
+
 @pytest.mark.slow
 def test_recipe_beats_fixed_frame(tmp_path):
-    """Measured (docs/lopr.md, session 4, stage by stage with these constants, about 2.5 h on one core):
-    best-of-10 IS 5->15 on 30 val windows 29.91 for ``lopr`` against 30.47 for the fixed frame (paired
-    difference -0.56 +- 0.77 over the 30 windows: below in the mean, within one standard error)."""
+    """The full recipe (``LOPR_RECIPE_DIR`` keeps and resumes its stages): the stochastic LOPR's best-of-10
+    IS 5 -> 15 on the val windows against the fixed frame's (docs/results/lopr_vs_fixed_frame)."""
     import os
 
+    from lopr_models.recipes import run_recipe
+
     work = Path(os.environ["LOPR_RECIPE_DIR"]) if os.environ.get("LOPR_RECIPE_DIR") else tmp_path
-    res = run_recipe(work)
-    assert res["is_5_15"]["lopr"] < res["is_5_15"]["fixed_frame"], res
+    summary = run_recipe(REPO / "recipes" / "lopr_vs_fixed_frame.json", work, jobs=2)
+    table = summary["stages"]["eval"]["output"]["table"]
+    assert table["lopr"]["15"]["is_mean"] < table["fixed_frame"]["15"]["is_mean"], table

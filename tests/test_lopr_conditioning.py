@@ -15,7 +15,6 @@ import torch
 from conftest import tiny_vaegan_config
 from lopr_models import checkpoint as CK, models as MZ, registry as R
 from lopr_models.data import OGMSequenceDataset
-from lopr_models.encode import encode_store
 from lopr_models.data.latents import LatentWindowDataset
 from lopr_models.models.conditioning import ConditioningConfig
 from lopr_models.models.lopr import CONDITIONED_VARIANTS, LOPR, LOPRConfig
@@ -374,184 +373,19 @@ def test_lopr_eval_passes_the_conditioning(synth_store):
 
 
 # ------------------------------------------------------------------------------------------------
-# Slow: the ablation recipe of docs/conditioning.md (paper Table 3 style: trajectory / maps / cameras)
+# Slow: the ablation of docs/conditioning.md (recipes/conditioning_ablation.json)
 # ------------------------------------------------------------------------------------------------
-
-#: The ablation store: synthetic nuScenes with cameras (4 Hz, stored at 112 x 112) and maps; scene
-#: index % 5 == 4 is val (manifests/synthetic_splits.json convention).
-ABLATION_STORE = {"n_scenes": 25, "seconds": 10.0, "seed": 11}
-ABLATION_CAMERA_SIZE = 112
-#: The VAE-GAN (same as the LOPR recipe's: 16 x 16 x 16 latent), trained unless a checkpoint is given.
-ABLATION_VAEGAN = {
-    "model": {"latent_channels": 16, "latent_size": 16, "base_channels": 16, "channel_mult": [1, 2, 4],
-              "norm_groups": 8, "disc_channels": 16, "disc_max_channels": 64, "disc_layers": 2, "disc_scales": 2},
-    "variant": "recon_kl_adv",
-    "loss": {"beta": 0.001, "adv_weight": 0.01, "r1_every": 8, "perceptual": "feature_matching"},
-    "train": {"steps": 2000, "batch_size": 8, "augment": "mirror_rot90", "lr": 4e-4, "checkpoint_every": 500,
-              "image_every": 0, "log_every": 50, "keep_checkpoints": 1},
-}
-#: The stochastic LOPR of every row (a small one; camera rows train the tiny DINOv2 backbone from
-#: random init, as no weights can be downloaded here). Time reversal is the only augmentation
-#: (cameras are never mirrored).
-ABLATION_LOPR = {
-    "model": {"patch_grid": 2, "d_model": 132, "n_heads": 6, "n_layers": 3, "n_layers_prior": 3,
-              "n_layers_posterior": 3, "d_ff": 528, "s_dim": 32, "dropout": 0.1, "residual": True},
-    "loss": {"beta_start": 2e-6, "beta_end": 0.2, "warmup_epochs": 1, "anneal_steps": 1000},
-    "train": {"steps": 2000, "batch_size": 16, "lr": 5e-4, "warmup_steps": 100, "lr_schedule": "cosine",
-              "augment": "reverse", "checkpoint_every": 400, "image_every": 0, "log_every": 50,
-              "keep_checkpoints": 1},
-}
-#: The conditioning encoders of the recipe (small; the layer counts of the paper's camera module,
-#: 1 / 4 / 4, are cut to 1 / 1 / 1 for the CPU).
-ABLATION_COND = {"map_channels": [16, 32, 64], "map_grid": 2, "trajectory_hidden": 64, "camera_backbone": "tiny",
-                 "camera_backbone_trainable": True, "camera_image_size": ABLATION_CAMERA_SIZE, "camera_dim": 32,
-                 "camera_heads": 4, "camera_cross_view_layers": 1, "camera_time_layers": 1, "camera_view_grid": 1,
-                 "fusion_heads": 4}
-#: Camera rows follow the paper's two stages: a deterministic LOPR with the row's conditioning is
-#: trained this many steps first; its conditioning encoder then initialises the stochastic row's,
-#: where it stays frozen (``train.init_conditioning`` / ``freeze_conditioning``).
-ABLATION_CAMERA_PRETRAIN_STEPS = 500
-#: Table rows: label -> modalities (map, trajectory, cameras).
-ABLATION_ROWS = {"lopr": None, "+trajectory": (0, 1, 0), "+maps": (1, 0, 0), "+cameras": (0, 0, 1),
-                 "+trajectory +maps +cameras": (1, 1, 1)}
-
-
-def _row_dir(work: Path, label: str) -> Path:
-    return work / ("row_" + "".join(c for c in label if c.isalnum() or c == "_") or "lopr")
-
-
-def ablation_prepare(work: Path, say=print, quick: bool = False, vaegan: str | None = None,
-                     workers: int = 1) -> dict:
-    """Stages 1-3 of the ablation: the store (``workers`` scene processes), the VAE-GAN (trained
-    unless ``vaegan``, a checkpoint, is given) and the latents. Each stage is skipped when ``work``
-    already holds it. Returns ``{"vaegan": checkpoint, "times": {...}}``."""
-    import time
-
-    from ogmkit.build import BuildConfig, LocalExecutor, build_store
-    from ogmkit.sources.base import SourceSpec
-    from ogmkit.synth.write_nuscenes import SynthConfig, generate
-
-    from lopr_models.training import train_vaegan
-
-    work.mkdir(parents=True, exist_ok=True)
-    times: dict = {}
-    store = work / "data.zarr"
-    t0 = time.perf_counter()
-    if not (store / "zarr.json").exists():
-        st = dict(ABLATION_STORE, **({"n_scenes": 5, "seconds": 5.0} if quick else {}))
-        if not (work / "nuscenes").exists():
-            generate(work / "nuscenes", SynthConfig(**st, cameras=True), workers=workers)
-        build_store(SourceSpec("nuscenes", str(work / "nuscenes"), "v1.0-synth"), store,
-                    BuildConfig(camera_size=ABLATION_CAMERA_SIZE), executor=LocalExecutor(workers))
-    times["store_s"] = time.perf_counter() - t0
-    say(f"store: {times['store_s']:.0f} s")
-    vae_cfg = json.loads(json.dumps(ABLATION_VAEGAN))
-    lopr_cfg = json.loads(json.dumps(ABLATION_LOPR))
-    if quick:
-        vae_cfg["train"].update(steps=4, checkpoint_every=4, log_every=2)
-        lopr_cfg["train"].update(steps=3, checkpoint_every=3, log_every=1, batch_size=4)
-    (work / "vaegan.json").write_text(json.dumps(vae_cfg, indent=2))
-    (work / "lopr.json").write_text(json.dumps(lopr_cfg, indent=2))
-    t0 = time.perf_counter()
-    if vaegan is None:
-        vaegan = str(train_vaegan(store, work / "vaegan", work / "vaegan.json", device="cpu", split="train",
-                                  progress=False)["checkpoint"])
-    times["vaegan_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    encode_store(vaegan, store, work / "latents.zarr", dtype="float32")   # skips encoded scenes
-    times["encode_s"] = time.perf_counter() - t0
-    return {"vaegan": str(vaegan), "times": times}
-
-
-def ablation_train_row(work: Path, label: str, vaegan: str, say=print) -> dict:
-    """Stage 4 for one row of ``ABLATION_ROWS`` (resumes a run ``work`` holds). A row with cameras
-    first trains its deterministic stage (``ABLATION_CAMERA_PRETRAIN_STEPS``, run directory
-    ``<row>_det``). Returns the stochastic run's summary plus ``seconds`` (both stages)."""
-    import time
-
-    mods = ABLATION_ROWS[label]
-    cond = None if mods is None else {**ABLATION_COND, "use_map": bool(mods[0]),
-                                       "use_trajectory": bool(mods[1]), "use_cameras": bool(mods[2])}
-    run, cfg = _row_dir(work, label), work / "lopr.json"
-    common = dict(split="train", device="cpu", progress=False)
-    t0 = time.perf_counter()
-    if mods is not None and mods[2]:
-        lopr_cfg = json.loads(cfg.read_text())
-        steps = min(ABLATION_CAMERA_PRETRAIN_STEPS, lopr_cfg["train"]["steps"])
-        det = train_lopr(work / "data.zarr", work / "latents.zarr", vaegan, run.with_name(run.name + "_det"), cfg,
-                         model_config={"stochastic": False, "conditioning": cond}, steps=steps, **common)
-        say(f"{label}, deterministic stage: {time.perf_counter() - t0:.0f} s ({det['sec_per_step']:.3f} s/step)")
-        lopr_cfg["train"].update(init_conditioning=str(det["checkpoint"]), freeze_conditioning=True)
-        cfg = run.with_name(run.name + "_stage2.json")
-        cfg.write_text(json.dumps(lopr_cfg, indent=2))
-    s = train_lopr(work / "data.zarr", work / "latents.zarr", vaegan, run, cfg,
-                   model_config={"stochastic": True, "conditioning": cond}, **common)
-    s = dict(s, seconds=time.perf_counter() - t0)
-    say(f"{label}: {s['seconds']:.0f} s ({s['sec_per_step']:.3f} s/step)")
-    return s
-
-
-def ablation_evaluate(work: Path, labels, quick: bool = False, fixed_frame: bool = True) -> dict:
-    """Stage 5: ``lopr eval`` (best of 10, IS 5 -> 15 and 5 -> 30) of the rows ``labels`` (trained
-    in ``work``) and the fixed frame on the val windows. The windows depend only on the store, so
-    evaluations of disjoint rows (e.g. in parallel processes) can be merged. Returns label ->
-    ``ModelResult``."""
-    from lopr_models.evaluation import evaluate
-
-    labels = list(labels)
-    baseline = ["fixed_frame"] if fixed_frame else []
-    models = [(lab, CK.load_checkpoint(_row_dir(work, lab))) for lab in labels]
-    res = evaluate(work / "data.zarr", "val", models + baseline,
-                   horizons=(15, 30), samples=2 if quick else 10, max_sequences=4 if quick else 20,
-                   batch_size=4, speed_runs=1)
-    return dict(zip(labels + baseline, res))
-
-
-def ablation_table(results: dict, times: dict | None = None) -> dict:
-    """The figures of the table from label -> ``ModelResult``: IS mean and standard error per
-    horizon, and each row's paired difference to the unconditioned ``lopr`` row and to the fixed
-    frame (``paired_difference``: window by window, negative = better)."""
-    from lopr_models.evaluation import paired_difference
-
-    out: dict = {"windows": {h: next(iter(results.values())).horizons[h].n_sequences for h in (15, 30)}}
-    for h in (15, 30):
-        key = f"is_5_{h}"
-        out[key] = {lab: r.horizons[h].is_mean for lab, r in results.items()}
-        out[key + "_sem"] = {lab: r.horizons[h].is_sem for lab, r in results.items()}
-        for ref in ("lopr", "fixed_frame"):
-            if ref in results:
-                out[f"{key}_minus_{ref}"] = {lab: paired_difference(r.horizons[h], results[ref].horizons[h])
-                                             for lab, r in results.items() if lab != ref}
-    out["is_recon"] = {lab: r.is_recon for lab, r in results.items()}
-    out["hz"] = {lab: r.hz for lab, r in results.items()}
-    if times is not None:
-        out["times"] = times
-    return out
-
-
-def run_ablation(work: Path, say=print, quick: bool = False, vaegan: str | None = None, workers: int = 1) -> dict:
-    """The ablation: store -> VAE-GAN (or ``vaegan``, a checkpoint) -> latents -> one stochastic
-    LOPR per row -> ``lopr eval`` (best of 10, IS 5 -> 15 and 5 -> 30 on the val windows). Every
-    stage resumes / skips what ``work`` holds. ``quick``: a few steps of everything (a smoke run)."""
-    import time
-
-    prep = ablation_prepare(work, say, quick, vaegan, workers)
-    times = prep["times"]
-    for label in ABLATION_ROWS:
-        times[f"{label}_s"] = ablation_train_row(work, label, prep["vaegan"], say)["seconds"]
-    t0 = time.perf_counter()
-    results = ablation_evaluate(work, ABLATION_ROWS, quick)
-    times["eval_s"] = time.perf_counter() - t0
-    out = ablation_table(results, times)
-    say(json.dumps(out, indent=2))
-    return out
-
 
 @pytest.mark.slow
 def test_ablation_recipe(tmp_path):
+    """The full ablation (``LOPR_ABLATION_DIR`` keeps and resumes its stages; ``LOPR_RECIPE_DIR``, a finished
+    run of recipes/lopr_vs_fixed_frame.json, gives its VAE-GAN)."""
     import os
 
+    from lopr_models.recipes import run_recipe
+
     work = Path(os.environ["LOPR_ABLATION_DIR"]) if os.environ.get("LOPR_ABLATION_DIR") else tmp_path
-    res = run_ablation(work, vaegan=os.environ.get("LOPR_ABLATION_VAEGAN"))
-    for h in ("is_5_15", "is_5_30"):
-        assert all(np.isfinite(v) for v in res[h].values()), res
+    reuse = {"lopr_vs_fixed_frame": os.environ["LOPR_RECIPE_DIR"]} if os.environ.get("LOPR_RECIPE_DIR") else {}
+    summary = run_recipe(REPO / "recipes" / "conditioning_ablation.json", work, jobs=2, reuse=reuse)
+    table = summary["stages"]["eval"]["output"]["table"]
+    assert all(np.isfinite(v["15"]["is_mean"]) for v in table.values()), table

@@ -58,7 +58,7 @@ def test_conditioning_ablation_tiny_reuses_the_lopr_recipes_vaegan(lopr_recipe_r
     out = tmp_path / "ablation"
     summary = run_recipe(REPO / "recipes" / "conditioning_ablation.json", out, size="tiny",
                          stores={"store": synth_store}, reuse={"lopr_vs_fixed_frame": str(lopr_recipe_run)},
-                         jobs=2, say=lambda m: None)
+                         jobs=0, say=lambda m: None)
     assert summary["stages"]["vaegan"]["kind"] == "reused"
     _check_report(out, {"lopr", "+trajectory", "+maps", "+cameras", "+trajectory +maps +cameras", "fixed_frame"})
     stage2 = json.loads((out / "cameras" / "config.json").read_text())["train"]
@@ -91,7 +91,8 @@ def test_synthetic_store_stage_and_recipe_errors(tmp_path):
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
-    summary = run_recipe(REPO / "recipes" / f"{name}.json", tmp_path / name, size="tiny", stores=stores, jobs=0,
+    jobs = 2 if name == "model_sizes" else 0     # one recipe through the process pool (spawned stage processes)
+    summary = run_recipe(REPO / "recipes" / f"{name}.json", tmp_path / name, size="tiny", stores=stores, jobs=jobs,
                          say=lambda m: None)
     assert all(s.get("output") is not None for s in summary["stages"].values())
     assert (tmp_path / name / "results.md").read_text().startswith("# ")

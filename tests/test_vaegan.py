@@ -13,7 +13,7 @@ import torch
 import typer
 from typer.testing import CliRunner
 
-from lopr_models import checkpoint as CK, models as MZ, registry as R
+from lopr_models import checkpoint as CK, models as MZ
 from lopr_models.cli import app as lopr_app
 from lopr_models.data.latent_store import open_latents
 from lopr_models.encode import encode_store
@@ -22,7 +22,7 @@ from lopr_models.data.frames import FrameDataset, augment_frames, frame_order
 from lopr_models.data.samplers import StepBatchSampler
 from lopr_models.models.vaegan import VARIANTS, VAEGAN, VAEGANConfig, VAEGANLossConfig
 from lopr_models.objectives.vaegan import LPIPS, kl_per_pixel, load_lpips, resolve_perceptual
-from lopr_models.training import RunDir, Trainer, VAEGANTask, load_vaegan_config, train_vaegan
+from lopr_models.training import Trainer, VAEGANTask, load_vaegan_config, train_vaegan
 from lopr_models.training.logs import CSVLogger
 from lopr_models.training.rng import capture_rng_state, restore_rng_state
 

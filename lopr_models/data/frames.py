@@ -21,8 +21,7 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch

@@ -30,7 +30,6 @@ per (seed, epoch), indexed by the step) and :class:`WindowBatches`.
 """
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any, Sequence

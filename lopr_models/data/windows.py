@@ -41,17 +41,14 @@ told through the ``augmentation`` one-hot, or trained with spatial augmentations
 """
 from __future__ import annotations
 
-import json
 import math
 import os
-from pathlib import Path
 from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ogmkit.grid import GridSpec
 from ogmkit.schema import FRAMES_PER_CHUNK, decode_ogm
 
 from .augment import (LOCATIONS, Augmentation, _check_grid, _rebase, apply_augmentation, location_one_hot,
