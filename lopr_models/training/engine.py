@@ -26,7 +26,6 @@ so a GPU is not synchronised every step.
 from __future__ import annotations
 
 import contextlib
-import math
 import sys
 import time
 import warnings
@@ -42,7 +41,7 @@ from ..checkpoint import load_training_state, save_checkpoint
 from ..data.samplers import StepBatchSampler
 from .config import EngineConfig
 from .distributed import DistContext, all_reduce_gradients, init_distributed
-from .logs import CSVLogger, ProgressReporter, TensorBoardLogger
+from .logs import RunLog, TensorBoardLogger
 from .rng import capture_rng_state, restore_rng_state
 from .run_dir import RunDir
 
@@ -433,63 +432,18 @@ class Trainer:
         if self.run is None:
             raise ValueError("Trainer.fit needs a run directory")
         self.attach(task, state)
-        cfg, run, is_main = self.cfg, self.run, self.dist.is_main
-        total = cfg.steps
-        step = self.step
+        cfg, step, total = self.cfg, self.step, self.cfg.steps
         sampler = StepBatchSampler(len(task), task.epoch_order, cfg.batch_size, rank=self.dist.rank,
                                    world_size=self.dist.world_size, accumulate=cfg.accumulate, start_step=step,
                                    total_steps=total, seed=cfg.seed)
         if state is not None:
             sampler.check_resume(state["data"]["sampler"])
-        fields = ["step", "epoch", "lr", *[f for f in task.csv_fields if f not in ("step", "epoch", "lr")],
-                  "sec", "data_s"]
-        resumed = state is not None
-        logger = CSVLogger(run.log_csv, fields, resume_step=step if resumed else None) if is_main else None
-        tb = TensorBoardLogger(run.tensorboard, step if resumed else None, cfg.tensorboard and is_main, self.note)
-        bar = ProgressReporter(total, start=step, enabled=self.progress, description=task.kind)
-        pending: list[tuple[int, int, dict, float, float]] = []
-        first: dict = {}
-        last: dict = {}
-        times, waits = [], []
-
-        def flush() -> None:
-            nonlocal first, last
-            for s, epoch, logs, dt, wait in pending:
-                vals = {k: float(v) for k, v in logs.items()}
-                bad = {k: v for k, v in vals.items() if not math.isfinite(v)}
-                if bad:
-                    self.note(f"non-finite loss at step {s}: {bad}; stopping (last checkpoint: {last_checkpoint})")
-                    raise FloatingPointError(f"non-finite loss at step {s}: {bad}")
-                first = first or vals
-                last = vals
-                if logger is not None:
-                    logger.log({"step": s, "epoch": epoch, **{k: v for k, v in vals.items() if k in fields},
-                                "sec": dt, "data_s": wait})
-                tb.scalars(s, {**vals, "sec_per_step": dt})
-            if pending:
-                bar.update(pending[-1][0], {k: last[k] for k in task.progress_keys if k in last})
-            pending.clear()
-            if logger is not None:
-                logger.flush()
-            tb.flush()
-
-        def save(s: int) -> Path | None:
-            flush()
-            ts = self._training_state(s, sampler)
-            path = None
-            if is_main:
-                ema = self.ema.module if self.ema is not None else None
-                path = save_checkpoint(task.model, run.checkpoint_path(s), training_state=ts, ema=ema)
-                run.mark_latest(path)
-                run.prune(cfg.keep_checkpoints)
-            self.dist.barrier()
-            return path if path is not None else run.checkpoint_path(s)
-
+        log = RunLog(self.run, task.csv_fields, total, step, state is not None, self.dist.is_main, cfg.tensorboard,
+                     self.progress, task.progress_keys, task.kind, self.note)
         prev_det = torch.are_deterministic_algorithms_enabled()
         if cfg.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
-        t_session = time.perf_counter()
-        done_here = 0
+        t_session, done_here = time.perf_counter(), 0
         try:
             loader = iter(self._loader(sampler)) if step < total else None
             while step < total:
@@ -498,36 +452,40 @@ class Trainer:
                 wait = time.perf_counter() - t0
                 logs = self._train_step(micros, step, sampler)
                 epoch = int(sampler.positions(step, 0)[0] // sampler.n)
-                step += 1
-                done_here += 1
-                dt = time.perf_counter() - t0
-                times.append(dt)
-                waits.append(wait)
-                pending.append((step, epoch, logs, dt, wait))
+                step, done_here = step + 1, done_here + 1
+                log.add(step, epoch, logs, time.perf_counter() - t0, wait)
                 stop = stop_after is not None and done_here >= stop_after
                 if step % cfg.log_every == 0 or step == total:
-                    flush()
-                if is_main and cfg.image_every and (step % cfg.image_every == 0 or step == total):
-                    self._images(step, micros[0], tb)
+                    log.flush(last_checkpoint)
+                if self.dist.is_main and cfg.image_every and (step % cfg.image_every == 0 or step == total):
+                    self._images(step, micros[0], log.tb)
                 if step % cfg.checkpoint_every == 0 or step == total or stop:
-                    last_checkpoint = save(step)
+                    last_checkpoint = self._save(step, sampler, log, last_checkpoint)
                 if stop:
                     break
-            flush()
+            log.flush(last_checkpoint)
             if last_checkpoint is None:        # nothing to train (steps = 0): still leave a checkpoint
-                last_checkpoint = save(step)
+                last_checkpoint = self._save(step, sampler, log, None)
         finally:
             torch.use_deterministic_algorithms(prev_det)
-            bar.close()
-            tb.close()
-            if logger is not None:
-                logger.close()
+            log.close()
         elapsed = time.perf_counter() - t_session
-        med = float(np.median(times)) if times else float("nan")
-        wait_frac = float(np.sum(waits) / np.sum(times)) if times else float("nan")
-        self.note(f"session done: step {step}/{total}, {done_here} steps in {elapsed:.1f} s ({med:.3f} s/step "
-                  f"median, {100 * wait_frac:.1f} % waiting for data), checkpoint {last_checkpoint}")
-        return TrainResult(step, last_checkpoint, elapsed, med, wait_frac, first, last, run.path)
+        self.note(f"session done: step {step}/{total}, {done_here} steps in {elapsed:.1f} s ({log.median_step_s:.3f} "
+                  f"s/step median, {100 * log.data_wait_fraction:.1f} % waiting for data), checkpoint {last_checkpoint}")
+        return TrainResult(step, last_checkpoint, elapsed, log.median_step_s, log.data_wait_fraction, log.first,
+                           log.last, self.run.path)
+
+    def _save(self, step: int, sampler: StepBatchSampler, log: RunLog, last_checkpoint) -> Path:
+        """Checkpoint ``step`` (every rank gives its RNG state; rank 0 writes), after the logs are read back."""
+        log.flush(last_checkpoint)
+        ts = self._training_state(step, sampler)
+        if self.dist.is_main:
+            ema = self.ema.module if self.ema is not None else None
+            path = save_checkpoint(self.task.model, self.run.checkpoint_path(step), training_state=ts, ema=ema)
+            self.run.mark_latest(path)
+            self.run.prune(self.cfg.keep_checkpoints)
+        self.dist.barrier()
+        return self.run.checkpoint_path(step)
 
     def _images(self, step: int, batch: Any, tb: TensorBoardLogger) -> None:
         from .images import image_grid, save_image_grid

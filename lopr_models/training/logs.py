@@ -18,7 +18,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["CSVLogger", "TensorBoardLogger", "ProgressReporter", "read_tensorboard_scalars"]
+__all__ = ["CSVLogger", "TensorBoardLogger", "ProgressReporter", "RunLog", "read_tensorboard_scalars"]
 
 
 class CSVLogger:
@@ -191,3 +191,63 @@ class ProgressReporter:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
+
+
+class RunLog:
+    """What a training session reports, step by step: the values of each step are kept as tensors
+    until :meth:`flush` (every ``log_every`` steps and before a checkpoint), which reads them back once,
+    stops on a non-finite value, and writes the CSV rows, the TensorBoard scalars and the progress.
+    ``write=False`` (ranks other than 0) keeps the figures but writes nothing."""
+
+    def __init__(self, run, fields: Sequence[str], total: int, start: int, resumed: bool, write: bool,
+                 tensorboard: bool, progress: bool, progress_keys: Sequence[str], description: str, note=None):
+        self.fields = ["step", "epoch", "lr", *[f for f in fields if f not in ("step", "epoch", "lr")], "sec", "data_s"]
+        self.csv = CSVLogger(run.log_csv, self.fields, resume_step=start if resumed else None) if write else None
+        self.tb = TensorBoardLogger(run.tensorboard, start if resumed else None, tensorboard and write, note)
+        self.bar = ProgressReporter(total, start=start, enabled=progress, description=description)
+        self.progress_keys, self.note = tuple(progress_keys), note
+        self.pending: list[tuple[int, int, Mapping, float, float]] = []
+        self.first: dict = {}
+        self.last: dict = {}
+        self.times: list[float] = []
+        self.waits: list[float] = []
+
+    def add(self, step: int, epoch: int, values: Mapping, seconds: float, wait: float) -> None:
+        self.pending.append((step, epoch, values, seconds, wait))
+        self.times.append(seconds)
+        self.waits.append(wait)
+
+    def flush(self, last_checkpoint=None) -> None:
+        for s, epoch, logs, dt, wait in self.pending:
+            vals = {k: float(v) for k, v in logs.items()}
+            bad = {k: v for k, v in vals.items() if not math.isfinite(v)}
+            if bad:
+                if self.note is not None:
+                    self.note(f"non-finite loss at step {s}: {bad}; stopping (last checkpoint: {last_checkpoint})")
+                raise FloatingPointError(f"non-finite loss at step {s}: {bad}")
+            self.first = self.first or vals
+            self.last = vals
+            if self.csv is not None:
+                self.csv.log({"step": s, "epoch": epoch, **{k: v for k, v in vals.items() if k in self.fields},
+                              "sec": dt, "data_s": wait})
+            self.tb.scalars(s, {**vals, "sec_per_step": dt})
+        if self.pending:
+            self.bar.update(self.pending[-1][0], {k: self.last[k] for k in self.progress_keys if k in self.last})
+        self.pending.clear()
+        if self.csv is not None:
+            self.csv.flush()
+        self.tb.flush()
+
+    @property
+    def median_step_s(self) -> float:
+        return float(np.median(self.times)) if self.times else float("nan")
+
+    @property
+    def data_wait_fraction(self) -> float:
+        return float(np.sum(self.waits) / np.sum(self.times)) if self.times else float("nan")
+
+    def close(self) -> None:
+        self.bar.close()
+        self.tb.close()
+        if self.csv is not None:
+            self.csv.close()

@@ -314,6 +314,38 @@ def _fresh_model(trainer: Trainer, m_cfg, t_cfg, vaegan_model, ds, lat_path):
     return model.to(trainer.device).train()
 
 
+def _complete_config(trainer: Trainer, fields: dict, vaegan_model, where: str):
+    """The LOPRConfig of a fresh run: the config's fields plus the VAE-GAN's (with a warning when the
+    residual head is rank-limited)."""
+    from ..models.lopr import LOPRConfig
+
+    m_cfg = LOPRConfig(**fields, vaegan=vaegan_model.config)
+    name = "lopr" if m_cfg.stochastic else "lopr_deterministic"
+    trainer.note(f"VAE-GAN {where} (latent {m_cfg.latent_shape}) embedded in the {name} model")
+    if m_cfg.d_model < m_cfg.token_dim:
+        trainer.note(f"warning: tokens of {m_cfg.token_dim} numbers are projected to d_model {m_cfg.d_model}: "
+                     f"the residual head can change each token only within a {m_cfg.d_model}-dimensional "
+                     "subspace, which cannot express a content-dependent shift of the map (use d_model >= "
+                     "token size, fewer latent channels or a finer patch_grid; docs/lopr.md)")
+    return m_cfg
+
+
+def _dataset(m_cfg, l_cfg, t_cfg, store: str, lat_path: str | None, split, scenes):
+    """The training windows, checked against the model's latent and grid shapes."""
+    from ..data.latents import LatentWindowDataset
+
+    ds = LatentWindowDataset(lat_path, store, split=split, scenes=scenes, observed=m_cfg.observed,
+                             future=m_cfg.future, rate_hz=t_cfg.rate_hz, window_step=t_cfg.window_step,
+                             augment=t_cfg.augment, seed=t_cfg.seed, logvar=t_cfg.sample_latents,
+                             ogm=l_cfg.decoded_weight > 0, **m_cfg.data_flags)
+    if ds.latent_shape is not None and tuple(ds.latent_shape) != tuple(m_cfg.latent_shape):
+        raise ValueError(f"the latents are {tuple(ds.latent_shape)}, the model's VAE-GAN gives {m_cfg.latent_shape}")
+    img = m_cfg.vaegan.image_size
+    if tuple(ds.grid.shape) != (img, img):
+        raise ValueError(f"the store's grids are {tuple(ds.grid.shape)}, the VAE-GAN takes {img} x {img}")
+    return ds
+
+
 def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaegan: str | os.PathLike | None,
                out: str | os.PathLike, config: str | os.PathLike | None = None, *,
                model_config: Mapping | None = None, loss_config: LOPRLossConfig | None = None,
@@ -340,8 +372,6 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
         ``data_wait_fraction``, ``first`` / ``last`` (logged values of this session), ``model`` (name),
         ``parameters``.
     """
-    from ..data.latents import LatentWindowDataset
-    from ..models.lopr import LOPRConfig
     from .device import resolve_device
 
     trainer = Trainer(out, resolve_device(device), progress=progress, log=log)
@@ -357,14 +387,7 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
             vaegan_model, where = _load_vaegan(vaegan)
         m_cfg, l_cfg, t_cfg = _resolve_configs(trainer, ckpt, state, config, model_config, loss_config, train_config)
         if state is None:
-            m_cfg = LOPRConfig(**m_cfg, vaegan=vaegan_model.config)
-            name = "lopr" if m_cfg.stochastic else "lopr_deterministic"
-            trainer.note(f"VAE-GAN {where} (latent {m_cfg.latent_shape}) embedded in the {name} model")
-            if m_cfg.d_model < m_cfg.token_dim:
-                trainer.note(f"warning: tokens of {m_cfg.token_dim} numbers are projected to d_model {m_cfg.d_model}: "
-                             f"the residual head can change each token only within a {m_cfg.d_model}-dimensional "
-                             "subspace, which cannot express a content-dependent shift of the map (use d_model >= "
-                             "token size, fewer latent channels or a finer patch_grid; docs/lopr.md)")
+            m_cfg = _complete_config(trainer, m_cfg, vaegan_model, where)
         overrides = dict(train_overrides or {})
         if steps is not None:
             overrides["steps"] = int(steps)
@@ -373,15 +396,7 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
         if state is not None and (state["data"].get("store"), state["data"].get("latents")) != (store, lat_path):
             trainer.note(f"warning: resuming with data {store} / {lat_path}, the run was trained on "
                          f"{state['data'].get('store')} / {state['data'].get('latents')}")
-        ds = LatentWindowDataset(lat_path, store, split=split, scenes=scenes, observed=m_cfg.observed,
-                                 future=m_cfg.future, rate_hz=t_cfg.rate_hz, window_step=t_cfg.window_step,
-                                 augment=t_cfg.augment, seed=t_cfg.seed, logvar=t_cfg.sample_latents,
-                                 ogm=l_cfg.decoded_weight > 0, **m_cfg.data_flags)
-        if ds.latent_shape is not None and tuple(ds.latent_shape) != tuple(m_cfg.latent_shape):
-            raise ValueError(f"the latents are {tuple(ds.latent_shape)}, the model's VAE-GAN gives {m_cfg.latent_shape}")
-        img = m_cfg.vaegan.image_size
-        if tuple(ds.grid.shape) != (img, img):
-            raise ValueError(f"the store's grids are {tuple(ds.grid.shape)}, the VAE-GAN takes {img} x {img}")
+        ds = _dataset(m_cfg, l_cfg, t_cfg, store, lat_path, split, scenes)
         prev_det = torch.are_deterministic_algorithms_enabled()
         if t_cfg.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)

@@ -1,0 +1,92 @@
+"""``OUT/results.md`` and ``OUT/results.csv`` of a recipe run: every evaluation's table and paired
+differences, the reconstruction and benchmark figures, each stage's time."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+__all__ = ["write_report"]
+
+
+def _fmt(v: float, digits: int = 2) -> str:
+    return "n/a" if v is None or v != v else f"{v:.{digits}f}"
+
+
+def _flatten(obj: Any, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    if isinstance(obj, dict):
+        out: dict = {}
+        for k, v in obj.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: obj}
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return "" if v is None else str(v)
+
+
+def write_report(recipe: dict, summary: dict, out: Path) -> None:
+    """``results.md`` and ``results.csv``: every evaluation, its paired differences, reconstruction
+    figures and stage times."""
+    import csv
+
+    rep = recipe.get("report", {})
+    stages = summary["stages"]
+    lines = [f"# {rep.get('title', recipe['name'])}", "",
+             f"Recipe `{Path(recipe['_path']).name}` (size `{summary['size']}`). {recipe.get('about', '')}".strip(), ""]
+    rows = []
+    for name in rep.get("evaluations", [n for n, s in stages.items() if s.get("kind") == "evaluate"]):
+        if name not in stages:            # not run in this session (--stage)
+            continue
+        res = stages[name]["output"]
+        lines += [f"## {name}", "", Path(res["results"]).read_text().split("\n", 2)[2].strip(), ""]
+        if res["paired"]:
+            lines += ["Paired differences (window by window; negative: the first model is better):", "",
+                      "| model | minus | horizon | mean | sem | windows better | n |", "|---|---|---:|---:|---:|---:|---:|"]
+            for p in res["paired"]:
+                lines.append(f"| {p['a']} | {p['b']} | {p['horizon']} | {p['mean']:+.2f} | {p['sem']:.2f} | "
+                             f"{p['wins']} | {p['n']} |")
+                rows.append({"evaluation": name, "kind": "paired", "model": p["a"], "reference": p["b"],
+                             "horizon": p["horizon"], "mean": p["mean"], "sem": p["sem"], "wins": p["wins"], "n": p["n"]})
+            lines.append("")
+        for lab, hs in res["table"].items():
+            for h, v in hs.items():
+                rows.append({"evaluation": name, "kind": "is_best_of_k", "model": lab, "reference": "", "horizon": h,
+                             "mean": v["is_mean"], "sem": v["is_sem"], "wins": "", "n": v["n"]})
+    recon = {n: s for n, s in stages.items() if s.get("kind") == "reconstruction"}
+    if recon:
+        lines += ["## Reconstruction", "", "| stage | IS_recon | fixed frame at k = 1 | frames |", "|---|---:|---:|---:|"]
+        for n, s in recon.items():
+            o = s["output"]
+            lines.append(f"| {n} | {_fmt(o['is_recon'])} +- {_fmt(o['is_recon_sem'])} | "
+                         f"{_fmt(o['is_fixed_frame'])} +- {_fmt(o['is_fixed_frame_sem'])} | {o['n_frames']} |")
+            rows.append({"evaluation": n, "kind": "is_recon", "model": n, "reference": "", "horizon": "",
+                         "mean": o["is_recon"], "sem": o["is_recon_sem"], "wins": "", "n": o["n_frames"]})
+        lines.append("")
+    bench = {n: s for n, s in stages.items() if s.get("kind") == "benchmark"}
+    if bench:
+        keys = []
+        flat = {n: _flatten(s["output"]) for n, s in bench.items()}
+        for f in flat.values():
+            keys += [k for k in f if k not in keys]
+        lines += ["## Benchmarks", "", "| figure | " + " | ".join(bench) + " |",
+                  "|---|" + "---:|" * len(bench)]
+        for k in keys:
+            lines.append(f"| {k} | " + " | ".join(_cell(flat[n].get(k)) for n in bench) + " |")
+            for n in bench:
+                if isinstance(flat[n].get(k), (int, float)):
+                    rows.append({"evaluation": n, "kind": "benchmark", "model": k, "reference": "", "horizon": "",
+                                 "mean": flat[n][k], "sem": "", "wins": "", "n": ""})
+        lines.append("")
+    lines += ["## Stages", "", "| stage | kind | time |", "|---|---|---:|"]
+    for n, s in stages.items():
+        lines.append(f"| {n} | {s.get('kind')} | {s.get('seconds', 0) / 60:.1f} min |")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    with open(out / "results.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=["evaluation", "kind", "model", "reference", "horizon", "mean", "sem",
+                                           "wins", "n"])
+        w.writeheader()
+        w.writerows(rows)

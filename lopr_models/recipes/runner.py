@@ -1,0 +1,125 @@
+"""Running a recipe: stages in order, ``jobs`` at a time in processes of their own, resumable."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from .report import write_report
+from .spec import DONE, RecipeError, closure, expand, load_recipe, refs, resolve
+from .stages import run_stage
+
+__all__ = ["run_recipe"]
+
+
+class _InProcess:
+    """A stand-in for the process pool that runs each stage at once, in this process (``jobs=0``)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as e:          # noqa: BLE001  (re-raised by fut.result())
+            fut.set_exception(e)
+        return fut
+
+
+def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "full", jobs: int = 1,
+               threads: int = 1, reuse: Mapping[str, str] | None = None, stores: Mapping[str, str] | None = None,
+               publish: str | os.PathLike | None = None, only: list[str] | None = None,
+               say: Callable[[str], None] = print) -> dict:
+    """Run (or resume) the recipe at ``path`` in ``out``; see the module docstring.
+
+    ``jobs``: stages at a time, each in a process of its own (0: one at a time in this process).
+    ``stores``: stage name -> an existing output to use instead of running the stage (e.g. a store the
+    tests already built). ``only``: run just these stages and what they need (the report then covers
+    what is done). Returns the summary written to ``out/summary.json``.
+    """
+    recipe = load_recipe(path, size)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stages = expand(recipe, dict(reuse or {}))
+    if only:
+        unknown = [n for n in only if n not in stages]
+        if unknown:
+            raise RecipeError(f"{recipe['_path']}: no stage {unknown} (stages: {', '.join(stages)})")
+        keep = {m for n in only for m in closure(stages, n)}
+        stages = {n: st for n, st in stages.items() if n in keep}
+    outputs: dict[str, Any] = {}
+    info: dict[str, dict] = {}
+    for name, value in (stores or {}).items():
+        outputs[name] = str(value)
+        info[name] = {"kind": "given", "output": str(value), "seconds": 0.0}
+    pending = [n for n in stages if n not in outputs]
+    for n in list(pending):
+        st = stages[n]
+        if st["kind"] == "_done":
+            outputs[n], info[n] = st["output"], {"kind": "reused", "output": st["output"], "seconds": 0.0}
+            pending.remove(n)
+        elif (out / n / DONE).is_file():
+            done = json.loads((out / n / DONE).read_text())
+            outputs[n], info[n] = done["output"], {**done, "skipped": True}
+            pending.remove(n)
+            say(f"{n}: done earlier ({done['seconds']:.0f} s)")
+    running: dict = {}
+    t0 = time.perf_counter()
+    import multiprocessing as mp
+
+    pool_cm = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) if jobs > 0 \
+        else _InProcess()
+    jobs = max(1, jobs)
+    with pool_cm as pool:
+        while pending or running:
+            for n in list(pending):
+                st = stages[n]
+                deps = refs(st) | ({st["of"]} if st["kind"] == "_alias" else set())
+                if not deps <= set(outputs):
+                    continue
+                pending.remove(n)
+                if st["kind"] == "_alias":
+                    outputs[n] = outputs[st["of"]]
+                    info[n] = {"kind": "alias", "of": st["of"], "output": outputs[n], "seconds": 0.0}
+                    continue
+                if len(running) >= jobs:
+                    pending.insert(0, n)
+                    break
+                resolved = resolve({k: v for k, v in st.items() if k != "kind"}, outputs)
+                resolved["_repo"] = str(Path(recipe["_path"]).parents[1])
+                say(f"{n}: started ({st['kind']})")
+                running[pool.submit(run_stage, st["kind"], resolved, str(out / n), threads)] = n
+            if not running:
+                if pending:
+                    raise RecipeError(f"{recipe['_path']}: stages {pending} wait on each other")
+                break
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in finished:
+                n = running.pop(fut)
+                done = fut.result()            # a failed stage stops the recipe; finished stages stay done
+                outputs[n], info[n] = done["output"], done
+                say(f"{n}: done in {done['seconds']:.0f} s")
+    summary = {"recipe": recipe["name"], "file": recipe["_path"], "size": size, "about": recipe.get("about", ""),
+               "documents": recipe.get("documents", []), "stages": info,
+               "wall_seconds_this_session": round(time.perf_counter() - t0, 1)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_report(recipe, summary, out)
+    if publish is not None:
+        dest = Path(publish)
+        dest.mkdir(parents=True, exist_ok=True)
+        for f in ("results.md", "results.csv", "summary.json"):
+            shutil.copyfile(out / f, dest / f)
+        say(f"published {out / 'results.md'} to {dest}")
+    return summary
+
+

@@ -1,0 +1,129 @@
+"""Recipe files: reading, size overrides, ``@stage`` references, and the stages of other recipes."""
+from __future__ import annotations
+
+import copy
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = ["STAGE_KINDS", "DONE", "RecipeError", "load_recipe", "refs", "resolve", "expand", "closure"]
+
+STAGE_KINDS = ("synthetic_store", "recipe_stage", "train_vaegan", "train_lopr", "encode", "reconstruction", "evaluate",
+               "benchmark")
+DONE = "stage.json"
+
+
+class RecipeError(ValueError):
+    """A recipe file that cannot be run as written (the message names the file and the field)."""
+
+
+def _merge(base: Any, over: Any) -> Any:
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = _merge(base.get(k), v) if k in base else copy.deepcopy(v)
+        return out
+    return copy.deepcopy(over)
+
+
+def load_recipe(path: str | os.PathLike, size: str = "full") -> dict:
+    """The recipe at ``path`` with the overrides of ``size`` merged in (``full``: none), checked."""
+    from ..jsonfile import read_json
+
+    p = Path(path)
+    try:
+        data = read_json(p, "recipe", RecipeError)
+    except FileNotFoundError as e:
+        raise RecipeError(str(e)) from None
+    if not isinstance(data, dict) or not isinstance(data.get("stages"), dict) or not data["stages"]:
+        raise RecipeError(f"{p}: a recipe is a JSON object with a non-empty 'stages' object")
+    sizes = data.pop("sizes", {}) or {}
+    if size != "full":
+        if size not in sizes:
+            raise RecipeError(f"{p}: no size {size!r} (sizes: full{''.join(', ' + s for s in sizes)})")
+        data = _merge(data, sizes[size])
+    data["stages"] = {k: v for k, v in data["stages"].items() if v is not None}   # a size may drop stages
+    data.setdefault("name", p.stem)
+    data["_path"], data["_size"] = str(p.resolve()), size
+    for name, st in data["stages"].items():
+        if not isinstance(st, dict) or st.get("kind") not in STAGE_KINDS:
+            raise RecipeError(f"{p}: stage {name!r} needs a 'kind', one of {', '.join(STAGE_KINDS)}")
+        for ref in refs(st):
+            if ref not in data["stages"]:
+                raise RecipeError(f"{p}: stage {name!r} names '@{ref}', which is not a stage")
+    return data
+
+
+def refs(obj: Any) -> set[str]:
+    if isinstance(obj, str) and obj.startswith("@"):
+        return {obj[1:].split("/", 1)[0]}
+    if isinstance(obj, dict):
+        return set().union(*(refs(v) for v in obj.values())) if obj else set()
+    if isinstance(obj, list):
+        return set().union(*(refs(v) for v in obj)) if obj else set()
+    return set()
+
+
+def resolve(obj: Any, outputs: Mapping[str, Any]) -> Any:
+    if isinstance(obj, str) and obj.startswith("@"):
+        name, sep, sub = obj[1:].partition("/")
+        return f"{outputs[name]}/{sub}" if sep else outputs[name]
+    if isinstance(obj, dict):
+        return {k: resolve(v, outputs) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [resolve(v, outputs) for v in obj]
+    return obj
+
+
+def expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
+    """Stages with ``recipe_stage`` entries replaced by the other recipe's stages (prefixed), or by
+    the output of a finished run of it (``reuse``)."""
+    stages: dict[str, dict] = {}
+    folder = Path(recipe["_path"]).parent
+    for name, st in recipe["stages"].items():
+        if st["kind"] != "recipe_stage":
+            stages[name] = st
+            continue
+        other = load_recipe(folder / f"{st['recipe']}.json", recipe["_size"])
+        if st["recipe"] in reuse:
+            done = Path(reuse[st["recipe"]]) / st["stage"] / DONE
+            if not done.is_file():
+                raise RecipeError(f"--from {st['recipe']}={reuse[st['recipe']]}: its stage {st['stage']!r} is not done")
+            stages[name] = {"kind": "_done", "output": json.loads(done.read_text())["output"]}
+            continue
+        sub = expand(other, reuse)
+        needed = closure(sub, st["stage"])
+        prefix = f"{st['recipe']}."
+        for n in needed:
+            s = _rename_refs(sub[n], prefix)
+            stages[prefix + n] = s
+        stages[name] = {"kind": "_alias", "of": prefix + st["stage"]}
+    return stages
+
+
+def _rename_refs(obj: Any, prefix: str) -> Any:
+    if isinstance(obj, str) and obj.startswith("@"):
+        return "@" + prefix + obj[1:]      # (a sub-path stays behind the renamed stage)
+    if isinstance(obj, dict):
+        return {k: _rename_refs(v, prefix) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_rename_refs(v, prefix) for v in obj]
+    return obj
+
+
+def closure(stages: dict[str, dict], target: str) -> list[str]:
+    seen: list[str] = []
+
+    def visit(n: str) -> None:
+        if n in seen:
+            return
+        st = stages[n]
+        for r in sorted(refs(st) | ({st["of"]} if st.get("kind") == "_alias" else set())):
+            visit(r)
+        seen.append(n)
+
+    visit(target)
+    return seen
+
+
