@@ -169,6 +169,15 @@ class _TaskData(torch.utils.data.Dataset):
         return self.fetch([item])
 
 
+def _no_buffer_sync() -> dict:
+    """DDP keyword that stops the per-forward buffer broadcast (buffers are equal on every rank):
+    ``forward_sync_buffers`` where torch has it, ``broadcast_buffers`` (deprecated since) before."""
+    import inspect
+
+    params = inspect.signature(nn.parallel.DistributedDataParallel.__init__).parameters
+    return {"forward_sync_buffers": False} if "forward_sync_buffers" in params else {"broadcast_buffers": False}
+
+
 class Precision:
     """Autocast and gradient scaling: on CUDA with ``amp`` (bfloat16 where supported, else float16
     with a ``GradScaler`` per optimiser); on CPU only with an explicit ``amp_dtype="bfloat16"``."""
@@ -300,8 +309,8 @@ class Trainer:
         graph: nn.Module = _LossGraph(task.model)
         if self.dist.distributed and not self.multi_phase:
             ids = [dev.index] if dev.type == "cuda" else None
-            graph = nn.parallel.DistributedDataParallel(graph, device_ids=ids, broadcast_buffers=False,
-                                                        find_unused_parameters=True)
+            graph = nn.parallel.DistributedDataParallel(graph, device_ids=ids, find_unused_parameters=True,
+                                                        **_no_buffer_sync())
         if cfg.compile:
             graph = torch.compile(graph, backend=cfg.compile_backend)
         self.graph = graph
