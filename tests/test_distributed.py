@@ -188,6 +188,8 @@ def test_tensorboard_scalars_and_ema_weights(synth_store, latents, vaegan_ckpt, 
     assert by_dir.weights == "ema"
     assert by_dir.horizons[15].is_per_sequence == with_ema.horizons[15].is_per_sequence
     assert by_dir.horizons[15].is_per_sequence != with_raw.horizons[15].is_per_sequence
+    raw_by_dir = evaluate(synth_store, None, [str(tmp_path / "run")], weights="raw", **kw)[0]
+    assert raw_by_dir.weights == "raw" and raw_by_dir.horizons[15].is_per_sequence == with_raw.horizons[15].is_per_sequence
 
 
 def test_gradient_accumulation_equals_the_full_batch(synth_store, latents, vaegan_ckpt, tmp_path):

@@ -44,6 +44,7 @@ def eval_(
     speed_runs: Annotated[int, typer.Option(min=1, help="Timed runs for Hz.")] = 10,
     workers: Annotated[int, typer.Option(min=0, help="DataLoader workers.")] = 0,
     threads: Annotated[Optional[int], typer.Option(min=1, help="torch CPU threads (default: torch's).")] = None,
+    weights: Annotated[str, typer.Option(help="A checkpoint's weights: auto (EMA when it has them), ema, raw.")] = "auto",
 ):
     """Evaluate models on a store's split: the Table 2 layout of LOPR, as Markdown and CSV, plus GIFs."""
     import time
@@ -84,7 +85,7 @@ def eval_(
                            samples=samples, rate_hz=rate, window_step=stride_between_windows,
                            max_sequences=max_sequences, batch_size=batch_size, device=device,
                            split_kind=split_kind, seed=seed, gifs=gifs, out=out, speed_runs=speed_runs,
-                           workers=workers, progress=typer.echo)
+                           workers=workers, progress=typer.echo, weights=weights)
     except (ValueError, KeyError, TypeError) as e:
         fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
     paths = write_results(results, out, hs, meta=dict(store=str(data), split=split, observed=observed, rate_hz=rate,

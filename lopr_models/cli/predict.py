@@ -27,6 +27,8 @@ def predict(
                                                             "by mean IS.")] = 3,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the samples.")] = 0,
     device: DeviceOption = "auto",
+    weights: Annotated[str, typer.Option("--weights", help="A checkpoint's weights: auto (EMA when it has them), "
+                                                           "ema, raw.")] = "auto",
 ):
     """Forecast one window of a scene and render it (IS per frame in the titles) with ogmkit.viz. The
     conditioning the model declares (maps, trajectory, cameras, location) is read from the store."""
@@ -45,7 +47,7 @@ def predict(
     try:
         dev = resolve_device(device)
         label, _ = describe_model(model)
-        net = require_predictor(load_model(model, device=dev), model)
+        net = require_predictor(load_model(model, device=dev, weights=weights), model)
     except (FileNotFoundError, UnknownModelError, ValueError, TypeError, RuntimeError) as e:
         fail(str(e).strip("'\""))
     if not data.exists():

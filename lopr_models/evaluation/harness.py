@@ -137,10 +137,11 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
              max_sequences: int | None = None, batch_size: int = 4, device: str = "cpu",
              split_kind: str = "auto", seed: int = 0, gifs: int = 0, out: str | os.PathLike | None = None,
              speed_runs: int = 10, speed_horizon: int = 15, workers: int = 0,
-             progress: Callable[[str], None] | None = None, recon_frames: int | None = 200) -> list[ModelResult]:
+             progress: Callable[[str], None] | None = None, recon_frames: int | None = 200,
+             weights: str = "auto") -> list[ModelResult]:
     """Evaluate ``models`` (model names: registered, checkpoint or run directories; ``(label, name)`` or
-    ``(label, model)`` pairs) on
-    ``split`` of ``store``. Returns one :class:`ModelResult` per model; a horizon for which no window
+    ``(label, model)`` pairs) on ``split`` of ``store``; ``weights`` chooses a checkpoint's weights
+    (``auto``: the EMA ones when it has them; ``ema``; ``raw``). Returns one :class:`ModelResult` per model; a horizon for which no window
     fits has ``n_sequences == 0`` and a ``note``. GIFs (``gifs`` per model and horizon) go to
     ``out/gifs`` through :func:`ogmkit.viz.render_forecast`."""
     say = progress or (lambda _msg: None)
@@ -150,10 +151,11 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
     for m in models:
         if isinstance(m, (str, os.PathLike)):
             label, src = describe_model(m)
-            loaded.append((label, src, require_predictor(load_model(m, device), str(m))))
+            loaded.append((label, src, require_predictor(load_model(m, device, weights=weights), str(m))))
         elif isinstance(m[1], (str, os.PathLike)):        # (label, model name)
             label, spec = m
-            loaded.append((label, describe_model(spec)[1], require_predictor(load_model(spec, device), str(spec))))
+            loaded.append((label, describe_model(spec)[1],
+                           require_predictor(load_model(spec, device, weights=weights), str(spec))))
         else:
             label, model = m
             loaded.append((label, "given", require_predictor(model, label).to(device).eval()))
