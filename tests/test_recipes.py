@@ -52,6 +52,13 @@ def test_lopr_recipe_tiny_runs_resumes_and_publishes(lopr_recipe_run, synth_stor
                publish=tmp_path / "pub", say=said.append)
     assert sum("done earlier" in m for m in said) == 7 and not any("started" in m for m in said)
     assert {f.name for f in (tmp_path / "pub").iterdir()} == {"results.md", "results.csv", "summary.json"}
+    (out / "lopr" / "stage.json").unlink()            # as if killed after its last checkpoint
+    said.clear()
+    run_recipe(REPO / "recipes" / "lopr_vs_fixed_frame.json", out, size="tiny", stores={"store": synth_store},
+               only=["lopr"], jobs=0, say=said.append)
+    assert "lopr: started (train_lopr)" in said
+    assert json.loads((out / "lopr" / "stage.json").read_text())["attempts"] == 2
+    assert "| lopr | train_lopr |" in (md := (out / "results.md").read_text()) and "the last of 2 attempts" in md
 
 
 def test_conditioning_ablation_tiny_reuses_the_lopr_recipes_vaegan(lopr_recipe_run, synth_store, tmp_path):

@@ -28,6 +28,15 @@ def _cell(v: Any) -> str:
     return "" if v is None else str(v)
 
 
+def _attempts(stage: dict) -> int:
+    """How many runs a stage took: its own count, or for a training stage its run's resumes."""
+    n = stage.get("attempts", 1)
+    events = Path(str(stage.get("output"))) / "events.log"
+    if stage.get("kind", "").startswith("train_") and events.is_file():
+        n = max(n, 1 + sum(" resumed from " in ln for ln in events.read_text().splitlines()))
+    return n
+
+
 def write_report(recipe: dict, summary: dict, out: Path) -> None:
     """``results.md`` and ``results.csv``: every evaluation, its paired differences, reconstruction
     figures and stage times."""
@@ -83,7 +92,9 @@ def write_report(recipe: dict, summary: dict, out: Path) -> None:
         lines.append("")
     lines += ["## Stages", "", "| stage | kind | time |", "|---|---|---:|"]
     for n, s in stages.items():
-        lines.append(f"| {n} | {s.get('kind')} | {s.get('seconds', 0) / 60:.1f} min |")
+        tries = _attempts(s)
+        again = f" (the last of {tries} attempts)" if tries > 1 else ""
+        lines.append(f"| {n} | {s.get('kind')} | {s.get('seconds', 0) / 60:.1f} min{again} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     with open(out / "results.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["evaluation", "kind", "model", "reference", "horizon", "mean", "sem",

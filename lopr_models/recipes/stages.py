@@ -137,10 +137,15 @@ def run_stage(kind: str, st: dict, out: str, threads: int) -> dict:
     torch.set_num_threads(max(1, threads))
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True)
+    # An interrupted stage resumes from its own checkpoints; its earlier attempts' time is not known,
+    # so the report says how many attempts the measured time is the last of.
+    with open(d / "attempts.log", "a") as fh:
+        fh.write(time.strftime("%Y-%m-%dT%H:%M:%S") + " started\n")
+    attempts = len((d / "attempts.log").read_text().splitlines())
     t0 = time.perf_counter()
     result = _KINDS[kind](st, d)
     done = {"kind": kind, "output": result, "seconds": round(time.perf_counter() - t0, 1), "threads": threads,
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "attempts": attempts, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
     tmp = d / f".{DONE}.partial"
     tmp.write_text(json.dumps(done, indent=2) + "\n")
     os.replace(tmp, d / DONE)
