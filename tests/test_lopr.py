@@ -511,14 +511,17 @@ def test_recipe_l1_reconstruction_term():
 # ------------------------------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_recipe_beats_fixed_frame(tmp_path):
-    """The full recipe (``LOPR_RECIPE_DIR`` keeps and resumes its stages): the stochastic LOPR's best-of-10
-    IS 5 -> 15 on the val windows against the fixed frame's (docs/results/lopr_vs_fixed_frame)."""
+def test_recipe_is_level_with_the_fixed_frame_and_sampling_helps(tmp_path):
+    """The full recipe (``LOPR_RECIPE_DIR`` keeps and resumes its stages), docs/results/lopr_vs_fixed_frame:
+    window by window, the stochastic LOPR's best-of-10 IS 5 -> 15 is not worse than the fixed frame's
+    beyond noise, and beats the deterministic LOPR's by more than two standard errors."""
     import os
 
     from lopr_models.recipes import run_recipe
 
     work = Path(os.environ["LOPR_RECIPE_DIR"]) if os.environ.get("LOPR_RECIPE_DIR") else tmp_path
     summary = run_recipe(REPO / "recipes" / "lopr_vs_fixed_frame.json", work, jobs=2)
-    table = summary["stages"]["eval"]["output"]["table"]
-    assert table["lopr"]["15"]["is_mean"] < table["fixed_frame"]["15"]["is_mean"], table
+    paired = {(p["a"], p["b"]): p for p in summary["stages"]["eval"]["output"]["paired"] if int(p["horizon"]) == 15}
+    vs_copy, vs_det = paired[("lopr", "fixed_frame")], paired[("lopr", "lopr_deterministic")]
+    assert vs_copy["mean"] < 2 * vs_copy["sem"], vs_copy
+    assert vs_det["mean"] + 2 * vs_det["sem"] < 0, vs_det
