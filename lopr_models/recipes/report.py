@@ -28,6 +28,39 @@ def _cell(v: Any) -> str:
     return "" if v is None else str(v)
 
 
+def _benchmark_figures(output: dict) -> dict:
+    """A benchmark's flattened figures without the nested copies of top-level ones
+    (``results.cpu.stochastic_hz`` when ``stochastic_hz`` holds the same value)."""
+    flat = _flatten(output)
+    def copied(k: str) -> bool:
+        parts = k.split(".")
+        return any(flat.get(".".join(parts[i:]), object()) == flat[k] for i in range(1, len(parts)))
+    return {k: v for k, v in flat.items() if not copied(k)}
+
+
+def _benchmark_table(bench: dict, rows: list) -> list[str]:
+    """One column per benchmark stage; long texts (what was timed) once below the table."""
+    flat = {n: _benchmark_figures(s["output"]) for n, s in bench.items()}
+    keys: list[str] = []
+    for f in flat.values():
+        keys += [k for k in f if k not in keys]
+    texts = [k for k in keys if any(isinstance(f.get(k), str) and len(f[k]) > 40 for f in flat.values())]
+    lines = ["## Benchmarks", "", "| figure | " + " | ".join(bench) + " |", "|---|" + "---:|" * len(bench)]
+    for k in keys:
+        if k in texts:
+            continue
+        lines.append(f"| {k} | " + " | ".join(_cell(flat[n].get(k)) for n in bench) + " |")
+        for n in bench:
+            if isinstance(flat[n].get(k), (int, float)) and not isinstance(flat[n][k], bool):
+                rows.append({"evaluation": n, "kind": "benchmark", "model": k, "reference": "", "horizon": "",
+                             "mean": flat[n][k], "sem": "", "wins": "", "n": ""})
+    lines.append("")
+    for k in texts:
+        for text in dict.fromkeys(str(f.get(k)) for f in flat.values() if f.get(k) is not None):
+            lines += [f"`{k}`: {text}", ""]
+    return lines
+
+
 def _attempts(stage: dict) -> int:
     """How many runs a stage took: its own count, or for a training stage its run's resumes."""
     n = stage.get("attempts", 1)
@@ -77,19 +110,7 @@ def write_report(recipe: dict, summary: dict, out: Path) -> None:
         lines.append("")
     bench = {n: s for n, s in stages.items() if s.get("kind") == "benchmark"}
     if bench:
-        keys = []
-        flat = {n: _flatten(s["output"]) for n, s in bench.items()}
-        for f in flat.values():
-            keys += [k for k in f if k not in keys]
-        lines += ["## Benchmarks", "", "| figure | " + " | ".join(bench) + " |",
-                  "|---|" + "---:|" * len(bench)]
-        for k in keys:
-            lines.append(f"| {k} | " + " | ".join(_cell(flat[n].get(k)) for n in bench) + " |")
-            for n in bench:
-                if isinstance(flat[n].get(k), (int, float)):
-                    rows.append({"evaluation": n, "kind": "benchmark", "model": k, "reference": "", "horizon": "",
-                                 "mean": flat[n][k], "sem": "", "wins": "", "n": ""})
-        lines.append("")
+        lines += _benchmark_table(bench, rows)
     lines += ["## Stages", "", "| stage | kind | time |", "|---|---|---:|"]
     for n, s in stages.items():
         tries = _attempts(s)
