@@ -13,7 +13,6 @@ Reliability rules:
 """
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import shutil
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .grid import GridSpec
+from .locks import DirLock, DirLocked
 from .schema import ARRAYS, CAMERA_SIZE, FRAMES_PER_CHUNK, SCHEMA_VERSION, SchemaError, array_attrs, \
     encode_ogm, validate_scene
 
@@ -34,57 +34,16 @@ def _zarr():
     return zarr
 
 
-class StoreLocked(RuntimeError):
+class StoreLocked(DirLocked):
     pass
 
 
-class StoreLock:
-    """Exclusive writer lock on a store directory (context manager)."""
+class StoreLock(DirLock):
+    """Exclusive writer lock on a store directory (``<store>/.ogmkit.lock``; context manager)."""
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self._fh = None
-
-    def __enter__(self):
-        self.path.mkdir(parents=True, exist_ok=True)
-        lock = self.path / ".ogmkit.lock"
-        fh = open(lock, "a+")
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            fh.seek(0)
-            holder = fh.read().strip() or "another process"
-            fh.close()
-            raise StoreLocked(f"{self.path} is being written by another build ({holder}); "
-                              "wait for it to finish or stop it") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"pid {os.getpid()} on {os.uname().nodename}")
-        fh.flush()
-        self._fh = fh
-        return self
-
-    @staticmethod
-    def holder(path: str | Path) -> str | None:
-        """Who holds the writer lock of the store at ``path`` (``"pid N on HOST"``), or None when no
-        build is writing it. Takes no lock."""
-        lock = Path(path) / ".ogmkit.lock"
-        if not lock.is_file():
-            return None
-        with open(lock, "a+") as fh:
-            try:
-                fcntl.flock(fh.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except BlockingIOError:
-                fh.seek(0)
-                return fh.read().strip() or "another process"
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
-        return None
-
-    def __exit__(self, *exc):
-        if self._fh is not None:
-            fcntl.flock(self._fh.fileno(), fcntl.LOCK_UN)
-            self._fh.close()
-            self._fh = None
+    lock_name = ".ogmkit.lock"
+    what = "build"
+    error = StoreLocked
 
 
 def create_or_open(path: str | Path, grid: GridSpec, source_kind: str, overwrite: bool = False):
