@@ -25,14 +25,103 @@ class ExecutorKind(str, Enum):
     dask = "dask"
 
 
+#: where a build looks when --dataroot is not given (the last: the devkit's own ``NuScenes(dataroot=)`` default)
+NUSCENES_ENV = "NUSCENES_DATAROOT"
+WAYMO_ENV = "WAYMO_DATAROOT"
+NUSCENES_DEVKIT_DATAROOT = "/data/sets/nuscenes"
+
+
+def fail(message: str, code: int = 2):
+    """One line ``error: ...`` on stderr and exit ``code`` (2: bad input or usage)."""
+    typer.echo(f"error: {' '.join(str(message).split())}", err=True)
+    raise typer.Exit(code)
+
+
+def check_numbers(cells: int, resolution: float, workers: int) -> None:
+    """Reject numeric options that cannot make a grid or a pool, before anything is opened or created."""
+    import math
+    if cells < 1:
+        fail(f"--cells must be a positive number of cells per side, got {cells}")
+    if not (math.isfinite(resolution) and resolution > 0):
+        fail(f"--resolution must be a positive, finite cell size in metres, got {resolution}")
+    if workers < 1:
+        fail(f"--workers must be at least 1, got {workers}")
+
+
+def check_out(out: Path) -> None:
+    """``--out`` must be a folder (a store) or not exist yet; an existing file is never touched."""
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out} exists and is not a folder (a Zarr store is a folder); choose another path")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                fail(f"--out {out}: {parent} is a file, not a folder; choose another path")
+            break
+
+
+def _no_dataroot(kind: str, looked: str) -> None:
+    fail(f"no {'nuScenes' if kind == 'nuscenes' else 'Waymo v2'} dataroot: {looked}; pass --dataroot DIR, or make "
+         f"a synthetic one with: ogmkit synth {kind} --out DIR")
+
+
+def resolve_nuscenes(dataroot: Optional[Path], version: Optional[str]) -> tuple[Path, str]:
+    """``--dataroot`` (else ``$NUSCENES_DATAROOT``, else the devkit's ``/data/sets/nuscenes``) and
+    ``--version`` (else the one folder of nuScenes tables found there)."""
+    import os
+
+    from ..sources.nuscenes import table_versions
+    if dataroot is None:
+        env = os.environ.get(NUSCENES_ENV, "")
+        if env:
+            dataroot = Path(env)
+            if not dataroot.is_dir():
+                why = "is not a folder" if dataroot.exists() else "does not exist"
+                _no_dataroot("nuscenes", f"--dataroot not given, ${NUSCENES_ENV}={env} {why}")
+        else:
+            dataroot = Path(NUSCENES_DEVKIT_DATAROOT)
+            if not dataroot.is_dir():
+                _no_dataroot("nuscenes", f"--dataroot not given, ${NUSCENES_ENV} is not set, and the devkit "
+                                         f"default {NUSCENES_DEVKIT_DATAROOT} does not exist")
+    elif not dataroot.exists():
+        _no_dataroot("nuscenes", f"--dataroot {dataroot} does not exist")
+    if version is None and dataroot.is_dir():
+        found = table_versions(dataroot)
+        if len(found) == 1:
+            version = found[0]
+        elif found:
+            fail(f"{dataroot} holds several nuScenes versions ({', '.join(found)}); choose one with --version")
+        else:
+            fail(f"{dataroot} holds no folder of nuScenes tables (a version folder such as v1.0-mini with "
+                 f"scene.json); pass --dataroot DIR, or make a synthetic one with: ogmkit synth nuscenes --out DIR")
+    return dataroot, version or ""
+
+
+def resolve_waymo(dataroot: Optional[Path]) -> Path:
+    """``--dataroot``, else ``$WAYMO_DATAROOT``."""
+    import os
+    if dataroot is not None:
+        if not dataroot.exists():
+            _no_dataroot("waymo", f"--dataroot {dataroot} does not exist")
+        return dataroot
+    env = os.environ.get(WAYMO_ENV, "")
+    if not env:
+        _no_dataroot("waymo", f"--dataroot not given and ${WAYMO_ENV} is not set")
+    if not Path(env).is_dir():
+        why = "is not a folder" if Path(env).exists() else "does not exist"
+        _no_dataroot("waymo", f"--dataroot not given, ${WAYMO_ENV}={env} {why}")
+    return Path(env)
+
+
 def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optional[str], scenes: Optional[list[str]],
               cells: int, resolution: float, fusion: Fusion, ground: Ground, free_missing: bool, cameras: bool,
               maps: bool, workers: int, executor: ExecutorKind, scheduler: Optional[str], overwrite: bool) -> None:
+    """Validate every option, then open the source, then build. Bad input is one ``error:`` line, exit 2."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from ..build import BuildConfig, DaskExecutor, LocalExecutor, build_store, summary_dict
+    from ..build import BuildConfig, DaskExecutor, LocalExecutor, build_store, open_source, summary_dict
+    from ..schema import SchemaError
     from ..sources.base import SourceError, SourceSpec
     from ..splits import scenes_of_split
     from ..store import StoreLocked
@@ -42,19 +131,21 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
     cfg = BuildConfig(grid_shape=(cells, cells), resolution_m=resolution, fusion=fusion.value, ground=ground.value,
                       free_missing=free_missing, cameras=cameras, maps=maps)
     try:
-        from ..build import open_source
         available = open_source(spec).scenes()
-    except SourceError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2)
+    except (SourceError, ImportError) as e:
+        fail(e)
+    if not available:
+        fail(f"{dataroot}: the dataset holds no scenes")
     wanted = list(scenes or [])
     if split:
         try:
             wanted += scenes_of_split(split, kind, available)
         except ValueError as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2)
-    ex = DaskExecutor(scheduler) if executor == ExecutorKind.dask else LocalExecutor(workers)
+            fail(e)
+    try:
+        ex = DaskExecutor(scheduler) if executor == ExecutorKind.dask else LocalExecutor(workers)
+    except (ImportError, OSError) as e:      # no `dist` extra, or no scheduler at that address
+        fail(f"--executor dask: {e}")
     target = wanted or available
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as prog:
@@ -72,15 +163,21 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
                 frames_task[scene] = prog.add_task(f"  {scene}", total=total)
             prog.update(frames_task[scene], completed=done, total=total)
 
+        error = None
         try:
             reports = build_store(spec, out, cfg, scenes=target, executor=ex, overwrite=overwrite,
                                   on_report=on_report, frame_progress=frame_progress)
         except StoreLocked as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(3)
-        except SourceError as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2)
+            error = (e, 3)
+        except (SourceError, SchemaError) as e:
+            error = (e, 2)
+        except OSError as e:                 # e.g. no permission to create the store
+            error = (f"{out}: cannot write the store ({e.strerror or e}"
+                     f"{': ' + e.filename if e.filename else ''})", 2)
+        if error is not None:
+            prog.live.transient = True       # a refused build leaves its error line alone, no empty bars
+    if error is not None:
+        fail(*error)
     table = Table(title=f"ogmkit build {kind} -> {out}")
     for col in ("scene", "status", "frames", "seconds", "message"):
         table.add_column(col)
@@ -101,47 +198,60 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
 
 @app.command("nuscenes")
 def nuscenes(
-    dataroot: Annotated[Path, typer.Option(help="nuScenes dataroot (the folder holding the version folder).")],
-    out: Annotated[Path, typer.Option(help="Zarr store to write or resume.")],
-    version: Annotated[str, typer.Option(help="Version folder: v1.0-mini, v1.0-trainval, v1.0-synth, ...")] = "v1.0-trainval",
+    out: Annotated[Path, typer.Option(help="Zarr store (a folder) to write or resume.")],
+    dataroot: Annotated[Optional[Path], typer.Option(
+        help="nuScenes dataroot (the folder holding the version folder).",
+        show_default=f"${NUSCENES_ENV}, else {NUSCENES_DEVKIT_DATAROOT}")] = None,
+    version: Annotated[Optional[str], typer.Option(
+        help="Version folder: v1.0-mini, v1.0-trainval, v1.0-synth, ...",
+        show_default="the one folder of nuScenes tables (scene.json) in the dataroot")] = None,
     split: Annotated[Optional[str], typer.Option(help="A split of ogmkit/manifests/ (train, val, mini_train, ...) or a file of scene names.")] = None,
     scenes: Annotated[Optional[list[str]], typer.Option("--scene", help="Scene names (repeatable).")] = None,
-    cells: Annotated[int, typer.Option(help="Grid cells per side.")] = 128,
-    resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 1.0 / 3.0,
+    cells: Annotated[int, typer.Option(help="Grid cells per side (a positive integer).")] = 128,
+    resolution: Annotated[float, typer.Option(help="Cell size in metres (positive, finite).",
+                                              show_default="1/3")] = 1.0 / 3.0,
     fusion: Annotated[Fusion, typer.Option(help="Fusion model.")] = Fusion.ds,
     ground: Annotated[Ground, typer.Option(help="Ground segmentation method.")] = Ground.radial,
     free_missing: Annotated[bool, typer.Option(help="Directions without a return are free to the border.")] = False,
     cameras: Annotated[bool, typer.Option("--cameras/--no-cameras", help="Store the six cameras (224 x 224).")] = True,
     maps: Annotated[bool, typer.Option("--maps/--no-maps", help="Store the map raster.")] = True,
-    workers: Annotated[int, typer.Option(min=1, help="Local worker processes.")] = 1,
+    workers: Annotated[int, typer.Option(help="Local worker processes (at least 1).")] = 1,
     executor: Annotated[ExecutorKind, typer.Option(help="local processes or a Dask cluster.")] = ExecutorKind.local,
     scheduler: Annotated[Optional[str], typer.Option(help="Dask scheduler address (with --executor dask).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Discard what the store holds and rebuild.")] = False,
 ):
     """Build a store from a nuScenes dataroot. Complete scenes are skipped: rerun to resume."""
+    check_numbers(cells, resolution, workers)
+    check_out(out)
+    dataroot, version = resolve_nuscenes(dataroot, version)
     run_build("nuscenes", dataroot, version, out, split, scenes, cells, resolution, fusion, ground, free_missing,
               cameras, maps, workers, executor, scheduler, overwrite)
 
 
 @app.command("waymo")
 def waymo(
-    dataroot: Annotated[Path, typer.Option(help="Waymo v2 root: holds <split>/<component>/<segment>.parquet.")],
-    out: Annotated[Path, typer.Option(help="Zarr store to write or resume.")],
+    out: Annotated[Path, typer.Option(help="Zarr store (a folder) to write or resume.")],
+    dataroot: Annotated[Optional[Path], typer.Option(
+        help="Waymo v2 root: holds <split>/<component>/<segment>.parquet.", show_default=f"${WAYMO_ENV}")] = None,
     split: Annotated[str, typer.Option(help="Split folder: training, validation, testing (\"\" if dataroot is the split).")] = "training",
     segments: Annotated[Optional[list[str]], typer.Option("--segment", help="Segment context names (repeatable).")] = None,
     scene_list: Annotated[Optional[str], typer.Option("--scene-list", help="A file of segment names.")] = None,
-    cells: Annotated[int, typer.Option(help="Grid cells per side.")] = 128,
-    resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 1.0 / 3.0,
+    cells: Annotated[int, typer.Option(help="Grid cells per side (a positive integer).")] = 128,
+    resolution: Annotated[float, typer.Option(help="Cell size in metres (positive, finite).",
+                                              show_default="1/3")] = 1.0 / 3.0,
     fusion: Annotated[Fusion, typer.Option(help="Fusion model.")] = Fusion.ds,
     ground: Annotated[Ground, typer.Option(help="Ground segmentation method.")] = Ground.radial,
     free_missing: Annotated[bool, typer.Option(help="Directions without a return are free to the border.")] = False,
     cameras: Annotated[bool, typer.Option("--cameras/--no-cameras", help="Store the five cameras (224 x 224).")] = True,
     maps: Annotated[bool, typer.Option("--maps/--no-maps", help="Store map rasters where the data has them.")] = True,
-    workers: Annotated[int, typer.Option(min=1, help="Local worker processes.")] = 1,
+    workers: Annotated[int, typer.Option(help="Local worker processes (at least 1).")] = 1,
     executor: Annotated[ExecutorKind, typer.Option(help="local processes or a Dask cluster.")] = ExecutorKind.local,
     scheduler: Annotated[Optional[str], typer.Option(help="Dask scheduler address (with --executor dask).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Discard what the store holds and rebuild.")] = False,
 ):
     """Build a store from Waymo Open Dataset v2 Parquet (pyarrow only). Scenes are segments."""
+    check_numbers(cells, resolution, workers)
+    check_out(out)
+    dataroot = resolve_waymo(dataroot)
     run_build("waymo", dataroot, split, out, scene_list, segments, cells, resolution, fusion, ground, free_missing,
               cameras, maps, workers, executor, scheduler, overwrite)

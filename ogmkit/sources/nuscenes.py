@@ -7,6 +7,7 @@ and fails with the name of the first missing file.
 """
 from __future__ import annotations
 
+import json
 import os
 from functools import cached_property
 from pathlib import Path
@@ -21,6 +22,60 @@ CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK",
                    "CAM_BACK_RIGHT")
 MAP_LAYERS = ("drivable_area", "stop_line", "ped_crossing")
 POINT_DIMS = 5  #: x, y, z, intensity, ring (float32)
+
+
+def table_versions(root: str | Path) -> list[str]:
+    """Names of the folders of ``root`` that hold nuScenes tables (a ``scene.json``): the versions
+    ``NuScenes(version=...)`` can open, e.g. ``["v1.0-mini", "v1.0-trainval"]``. Empty when ``root`` is
+    not a readable folder."""
+    try:
+        return sorted(p.name for p in Path(root).iterdir() if (p / "scene.json").is_file())
+    except OSError:
+        return []
+
+
+def _check_table(path: Path, table, indexed: bool) -> None:
+    """A table is a list of records; the devkit indexes ``indexed`` tables by each record's token."""
+    if not isinstance(table, list):
+        raise SourceError(f"{path}: expected a JSON list of records, found a {type(table).__name__}")
+    if not indexed:
+        return
+    for i, rec in enumerate(table):
+        if not isinstance(rec, dict) or "token" not in rec:
+            raise SourceError(f"{path}: record {i} is not an object with a 'token'")
+
+
+_DEVKIT = None
+_LIDAR_TASKS = ("lidarseg", "panoptic")   #: tables the devkit indexes beyond ``table_names``
+
+
+def _devkit_class():
+    """The devkit's ``NuScenes`` with table loading that names the file on any fault (a missing,
+    unreadable or malformed table is a :class:`SourceError`, not a bare ``JSONDecodeError``)."""
+    global _DEVKIT
+    if _DEVKIT is None:
+        NuScenes = optional_import("nuscenes.nuscenes").NuScenes
+
+        class _NuScenes(NuScenes):
+            def __load_table__(self, table_name):
+                path = Path(self.table_root) / f"{table_name}.json"
+                try:
+                    table = super().__load_table__(table_name)
+                except FileNotFoundError:
+                    raise SourceError(f"{self.dataroot}: cannot open version {self.version}: missing table "
+                                      f"{path}") from None
+                except json.JSONDecodeError as e:
+                    raise SourceError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") \
+                        from None
+                except UnicodeDecodeError:
+                    raise SourceError(f"{path}: not UTF-8 text, cannot be a nuScenes table") from None
+                except OSError as e:
+                    raise SourceError(f"{path}: cannot be read ({e.strerror or e})") from None
+                _check_table(path, table, table_name in self.table_names or table_name in _LIDAR_TASKS)
+                return table
+
+        _DEVKIT = _NuScenes
+    return _DEVKIT
 
 
 def read_pcd_bin(path: str | Path, scene: str = "") -> np.ndarray:
@@ -57,19 +112,20 @@ class NuScenesSource:
 
     @cached_property
     def nusc(self):
-        NuScenes = optional_import("nuscenes.nuscenes").NuScenes
+        NuScenes = _devkit_class()
         table_root = self.root / self.spec.version
         if not self.root.is_dir():
-            raise SourceError(f"dataroot {self.root} does not exist")
-        if not table_root.is_dir():
-            found = sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+            raise SourceError(f"dataroot {self.root} does not exist" if not self.root.exists()
+                              else f"dataroot {self.root} is not a folder")
+        if not self.spec.version or not table_root.is_dir():
+            found = table_versions(self.root)
             raise SourceError(f"{self.root}: no version folder {self.spec.version!r} (found: {found or 'none'})")
         try:
             return NuScenes(version=self.spec.version, dataroot=str(self.root), verbose=False)
         except FileNotFoundError as e:
-            raise SourceError(f"{self.root}: cannot open version {self.spec.version}: missing table "
+            raise SourceError(f"{self.root}: cannot open version {self.spec.version}: missing "
                               f"{e.filename}") from None
-        except (ValueError, KeyError, AssertionError) as e:
+        except (ValueError, KeyError, TypeError, AssertionError) as e:
             raise SourceError(f"{self.root}: cannot open version {self.spec.version}: {type(e).__name__}: {e}") \
                 from None
 

@@ -82,6 +82,18 @@ STATS_LOCATION = "[StatsComponent].location"
 #: z forward): ``ego_from_camera_cv = vehicle_from_camera_waymo @ WAYMO_FROM_CV``.
 WAYMO_FROM_CV = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
 
+COMPONENT_DIRS = ("lidar", "vehicle_pose")   #: a split folder holds at least one of these
+
+
+def split_folders(root: str | Path) -> list[str]:
+    """Folders of ``root`` that look like Waymo v2 split folders (they hold a ``lidar/`` or
+    ``vehicle_pose/`` component folder)."""
+    try:
+        return sorted(p.name for p in Path(root).iterdir() if any((p / c).is_dir() for c in COMPONENT_DIRS))
+    except OSError:
+        return []
+
+
 _BUFFER = 1 << 20           #: buffered-stream reads: a column chunk is never loaded whole
 _BATCH = 2                  #: rows decoded at a time from the big components
 
@@ -335,13 +347,27 @@ class WaymoSource:
         return self.root / component / f"{scene}.parquet"
 
     def scenes(self) -> list[str]:
-        for comp in ("lidar", "vehicle_pose"):
+        """Segment names (the ``lidar`` component's files, else ``vehicle_pose``'s). Raises SourceError,
+        with a hint, when the split folder is missing or holds neither component."""
+        for comp in COMPONENT_DIRS:
             d = self.root / comp
             if d.is_dir():
-                return sorted(p.stem for p in d.glob("*.parquet"))
+                names = sorted(p.stem for p in d.glob("*.parquet"))
+                if names:
+                    return names
+        base = Path(self.spec.dataroot)
         if not self.root.is_dir():
-            raise SourceError(f"no Waymo v2 split folder at {self.root}")
-        return []
+            if not base.is_dir():
+                why = "not a folder" if base.exists() else "does not exist"
+                raise SourceError(f"no Waymo v2 dataroot at {base} ({why})")
+            if self.spec.version and any((base / c).is_dir() for c in COMPONENT_DIRS):
+                hint = f"; {base} itself holds components: pass --split ''"
+            else:
+                splits = split_folders(base)
+                hint = f" (split folders found: {', '.join(splits) if splits else 'none'})"
+            raise SourceError(f"no Waymo v2 split folder at {self.root}{hint}")
+        raise SourceError(f"no Waymo v2 segments in {self.root}: neither lidar/ nor vehicle_pose/ holds a .parquet "
+                          "file (layout: <dataroot>/<split>/<component>/<segment>.parquet)")
 
     # ---------------------------------------------------------------- small components
     def vehicle_poses(self, scene: str) -> tuple[np.ndarray, np.ndarray]:
