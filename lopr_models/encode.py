@@ -45,9 +45,13 @@ def load_vaegan(spec: str | os.PathLike, device: Any = "cpu"):
 
 
 def _source_scenes(path: Path, scenes: Sequence[str] | None) -> list[str]:
-    from ogmkit.store import complete_scenes
+    """The scenes to encode, each checked from metadata (a damaged one stops the encode before
+    anything is written)."""
+    from ogmkit.grid import GridSpec
+    from ogmkit.store import check_scene, list_scenes, open_store
 
-    have = complete_scenes(path)
+    grid = GridSpec.from_attr(open_store(path).attrs["grid"])
+    have = list_scenes(path)
     if scenes is None:
         if not have:
             from ogmkit.store import StoreLock
@@ -56,10 +60,12 @@ def _source_scenes(path: Path, scenes: Sequence[str] | None) -> list[str]:
             raise ValueError(f"{path} has no complete scene to encode"
                              + (f": a build is still writing it ({writer}); encode when it is done"
                                 if writer else " (build it with `ogmkit build`)"))
-        return have
+        scenes = have
     missing = [s for s in scenes if s not in have]
     if missing:
         raise KeyError(f"scenes not in {path}: {', '.join(missing)} (scenes: {', '.join(have) or 'none'})")
+    for name in scenes:
+        check_scene(path, name, grid.shape)
     return list(scenes)
 
 
@@ -102,7 +108,6 @@ def encode_store(model: str | os.PathLike, data: str | os.PathLike, out: str | o
     """
     import zarr
 
-    from ogmkit.schema import FRAMES_PER_CHUNK
     from ogmkit.store import SceneReader, open_store
 
     from .training.device import resolve_device
@@ -126,6 +131,7 @@ def encode_store(model: str | os.PathLike, data: str | os.PathLike, out: str | o
         "latent_shape": list(model.latent_shape), "dtype": dtype, "created_by": "lopr encode",
         "arrays": {"mu": list(_DIMS), "logvar": list(_DIMS), "timestamp": ["time"]},
     }
+    _check_out(out, src_path)
     if overwrite and out.exists():
         shutil.rmtree(out)
     if (out / "zarr.json").exists():
@@ -135,10 +141,12 @@ def encode_store(model: str | os.PathLike, data: str | os.PathLike, out: str | o
             if old.get(k) != attrs[k]:
                 raise ValueError(f"{out} already holds latents with {k}={old.get(k)!r} (now {attrs[k]!r}); "
                                  "use --overwrite or another --out")
+        created = False
     else:
         root = zarr.open_group(str(out), mode="w")
         root.attrs.update(attrs)
         root.require_group("scenes")
+        created = True
     scenes_dir = out / "scenes"
     scenes_dir.mkdir(parents=True, exist_ok=True)
     for child in scenes_dir.iterdir():      # leftovers of an interrupted run
@@ -147,40 +155,83 @@ def encode_store(model: str | os.PathLike, data: str | os.PathLike, out: str | o
 
     t0 = time.perf_counter()
     done, skipped = {}, []
-    c, h, w = model.latent_shape
-    for name in names:
-        reader = SceneReader(src, name)
-        n = reader.n_frames
-        final = scenes_dir / name
-        if (final / "zarr.json").exists():
-            g = zarr.open_group(str(final), mode="r")
-            if g.attrs.get("complete") and g.attrs.get("n_frames") == n:
+    try:
+        for name in names:
+            reader = SceneReader(src, name, checked=True)
+            if _scene_done(scenes_dir / name, reader.n_frames):
                 skipped.append(name)
-                done[name] = n
-                continue
-            shutil.rmtree(final)
-        partial = scenes_dir / f"{PARTIAL_PREFIX}{name}"
-        g = zarr.open_group(str(partial), mode="w")
-        chunk = min(FRAMES_PER_CHUNK, max(n, 1))
-        arrays = {}
-        for key in ("mu", "logvar"):
-            arrays[key] = g.create_array(key, shape=(n, c, h, w), chunks=(chunk, c, h, w), dtype=dtype,
-                                         dimension_names=_DIMS, fill_value=0)
-        ts = g.create_array("timestamp", shape=(n,), chunks=(chunk,), dtype="int64",
-                            dimension_names=("time",), fill_value=0)
-        if n:
-            ts[:] = np.asarray(reader.group["timestamp"][:], np.int64)
-        src_chunk = int(reader.group["ogm"].chunks[0])
-        for a in range(0, n, src_chunk):                      # chunk-aligned reads of the source
-            b = min(a + src_chunk, n)
-            mu, lv = _encode_frames(model, reader.ogm(slice(a, b)), batch_size, dev)
-            arrays["mu"][a:b] = mu.astype(dtype)
-            arrays["logvar"][a:b] = lv.astype(dtype)
-        g.attrs.update({"n_frames": n, "rate_hz": reader.attrs.get("rate_hz"), "source_scene": name,
-                        "complete": True})
-        os.replace(partial, final)
-        done[name] = n
-        if progress is not None:
-            progress(f"{name}: {n} frames")
+            else:
+                _encode_scene(model, reader, scenes_dir, dtype, batch_size, dev)
+                if progress is not None:
+                    progress(f"{name}: {reader.n_frames} frames")
+            done[name] = reader.n_frames
+    finally:
+        for child in scenes_dir.iterdir():      # never leave a half-written scene behind
+            if child.name.startswith(PARTIAL_PREFIX):
+                shutil.rmtree(child)
+        if created and not done:                # nothing encoded: no latent store either
+            shutil.rmtree(out, ignore_errors=True)
     return {"out": str(out), "scenes": done, "skipped": skipped, "frames": int(sum(done.values())),
             "seconds": time.perf_counter() - t0}
+
+
+def _check_out(out: Path, src_path: Path) -> None:
+    """``out`` may be new, empty or a latent store; never the source, a file or other data."""
+    if not out.exists():
+        return
+    if out.resolve() == src_path:
+        raise ValueError(f"--out {out} is the source store; write the latents elsewhere")
+    if not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a latent store")
+    leftovers = [p for p in out.rglob("*") if p.is_file() and PARTIAL_PREFIX not in p.as_posix()]
+    if leftovers:                       # more than an interrupted run's half-written scenes
+        from .data.latent_store import read_latent_root
+
+        read_latent_root(out)           # raises, naming the file, when it is not a latent store
+
+
+def _scene_done(final: Path, n: int) -> bool:
+    """A latent scene complete with ``n`` frames and intact files (else it is removed, to redo)."""
+    import zarr
+
+    from ogmkit.integrity import manifest_faults
+
+    if not (final / "zarr.json").exists():
+        return False
+    g = zarr.open_group(str(final), mode="r")
+    if g.attrs.get("complete") and g.attrs.get("n_frames") == n and not manifest_faults(final):
+        return True
+    shutil.rmtree(final)
+    return False
+
+
+def _encode_scene(model, reader, scenes_dir: Path, dtype: str, batch_size: int, dev) -> None:
+    """Encode one source scene under a partial name (every chunk, checksummed, in a manifest), then
+    rename it into place."""
+    import zarr
+
+    from ogmkit.integrity import write_manifest, zstd_with_checksum
+    from ogmkit.schema import FRAMES_PER_CHUNK
+
+    name, n = reader.name, reader.n_frames
+    c, h, w = model.latent_shape
+    partial, final = scenes_dir / f"{PARTIAL_PREFIX}{name}", scenes_dir / name
+    g = zarr.open_group(str(partial), mode="w")
+    chunk = min(FRAMES_PER_CHUNK, max(n, 1))
+    opts = dict(compressors=zstd_with_checksum(), config={"write_empty_chunks": True})
+    arrays = {key: g.create_array(key, shape=(n, c, h, w), chunks=(chunk, c, h, w), dtype=dtype,
+                                  dimension_names=_DIMS, fill_value=0, **opts) for key in ("mu", "logvar")}
+    ts = g.create_array("timestamp", shape=(n,), chunks=(chunk,), dtype="int64", dimension_names=("time",),
+                        fill_value=0, **opts)
+    if n:
+        ts[:] = np.asarray(reader.group["timestamp"][:], np.int64)
+    src_chunk = int(reader.group["ogm"].chunks[0])
+    for a in range(0, n, src_chunk):                      # chunk-aligned reads of the source
+        b = min(a + src_chunk, n)
+        mu, lv = _encode_frames(model, reader.ogm(slice(a, b)), batch_size, dev)
+        arrays["mu"][a:b] = mu.astype(dtype)
+        arrays["logvar"][a:b] = lv.astype(dtype)
+    g.attrs.update({"n_frames": n, "rate_hz": reader.attrs.get("rate_hz"), "source_scene": name, "complete": False})
+    write_manifest(partial)
+    g.attrs["complete"] = True
+    os.replace(partial, final)

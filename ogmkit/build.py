@@ -8,6 +8,7 @@ scenes that are already complete, so a killed build resumes where it stopped.
 """
 from __future__ import annotations
 
+import shutil
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -216,13 +217,13 @@ def build_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, progress: Callab
 def run_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, store_path: str,
               progress: Callable | None = None) -> SceneReport:
     """Build and write one scene; never raises for bad input (the report says what failed)."""
-    from .store import write_scene
+    from .store import write_scene_arrays
     t0 = time.perf_counter()
     if progress is not None:
         progress(scene, 0, 1)
     try:
         res = build_scene(spec, scene, cfg, None if progress is None else (lambda d, n: progress(scene, d, n)))
-        write_scene(store_path, scene, res.arrays, res.attrs)
+        write_scene_arrays(store_path, scene, res.arrays, res.attrs)
         return SceneReport(scene, "built", frames=int(res.arrays["ogm"].shape[0]),
                            seconds=time.perf_counter() - t0, notes=res.attrs["notes"])
     except SourceError as e:
@@ -258,7 +259,7 @@ class DaskExecutor:
 
     def __init__(self, scheduler: str | None = None, client=None):
         if client is None:
-            from .._optional import optional_import
+            from ._optional import optional_import
             distributed = optional_import("distributed")
             client = distributed.Client(scheduler)
         self.client = client
@@ -270,6 +271,23 @@ class DaskExecutor:
             yield f.result()
 
 
+def _damaged_scenes(out: Path, cfg: BuildConfig, names: set[str], explicit: bool) -> set[str]:
+    """Complete scenes to redo: those whose files disagree with their manifest (sizes; for scenes
+    named explicitly also the checksums, which reads their bytes). The damaged copy is removed."""
+    from .integrity import checksum_faults
+    from .store import scene_faults
+
+    damaged = set()
+    for name in sorted(names):
+        faults = scene_faults(out, name, cfg.grid.shape)
+        if not faults and explicit:
+            faults = checksum_faults(out / "scenes" / name)
+        if faults:
+            damaged.add(name)
+            shutil.rmtree(out / "scenes" / name)
+    return damaged
+
+
 def build_store(spec: SourceSpec, out: str | Path, cfg: BuildConfig, scenes: list[str] | None = None,
                 executor=None, overwrite: bool = False, on_report: Callable | None = None,
                 frame_progress: Callable | None = None) -> list[SceneReport]:
@@ -278,6 +296,7 @@ def build_store(spec: SourceSpec, out: str | Path, cfg: BuildConfig, scenes: lis
     out = Path(out)
     src = open_source(spec)
     available = src.scenes()
+    explicit = scenes is not None
     if scenes is None:
         scenes = available
     missing = [s for s in scenes if s not in available]
@@ -287,7 +306,8 @@ def build_store(spec: SourceSpec, out: str | Path, cfg: BuildConfig, scenes: lis
     with StoreLock(out):
         create_or_open(out, cfg.grid, spec.kind, overwrite=overwrite)
         clean_partials(out)
-        done = set(complete_scenes(out))
+        done = set(complete_scenes(out)) - _damaged_scenes(out, cfg, set(complete_scenes(out)) & set(todo_all),
+                                                           explicit=explicit)
         todo = []
         for s in todo_all:
             if s in done:

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+#: 2: every chunk written, Zstandard content checksums, a per-scene chunk manifest (:mod:`ogmkit.integrity`)
+SCHEMA_VERSION = 2
 
 OGM_SCALE = 1.0 / 254.0        #: stored uint8 q decodes to p = q / 254 (127 -> 0.5 exactly)
 MAP_LAYERS = ("drivable_area", "stop_line", "ped_crossing")
@@ -89,51 +90,70 @@ def array_attrs(spec: ArraySpec) -> dict:
     return attrs
 
 
-def validate_scene(name: str, group, grid_shape: tuple) -> list[str]:
-    """Return the list of faults of one scene group (empty when valid)."""
-    faults = []
-    attrs = dict(group.attrs)
-    for key in ("location", "source", "n_frames", "rate_hz", "modalities", "build_config", "complete"):
-        if key not in attrs:
-            faults.append(f"scene {name}: attribute {key!r} missing")
-    if not attrs.get("complete", False):
+REQUIRED_SCENE_ATTRS = ("location", "source", "n_frames", "rate_hz", "modalities", "build_config", "complete")
+
+
+def _dtype_ok(data_type, spec: ArraySpec) -> bool:
+    name = data_type.get("name") if isinstance(data_type, dict) else data_type
+    if spec.dtype == "str":
+        return isinstance(name, str) and name.lower() in ("string", "str", "vlen-utf8", "variable_length_utf8")
+    try:
+        return np.dtype(name) == np.dtype(spec.dtype)
+    except TypeError:
+        return False
+
+
+def scene_metadata_faults(name: str, attrs: dict, arrays: dict, grid_shape: tuple) -> list[str]:
+    """Faults of one scene found from its metadata alone (cheap: run on every open).
+
+    ``attrs``: the scene group's attributes; ``arrays``: per array name, its Zarr v3 metadata
+    (``shape``, ``data_type``, ``dimension_names``, ``chunk_grid``). Checks the required attributes,
+    the arrays the modalities promise (and no others), dimensions, dtypes, the grid's cells, and that
+    every time axis has ``n_frames`` frames.
+    """
+    faults = [f"scene {name}: attribute {k!r} missing" for k in REQUIRED_SCENE_ATTRS if k not in attrs]
+    if attrs.get("complete") is not True:
         faults.append(f"scene {name}: not marked complete")
-    modalities = attrs.get("modalities", {})
+    modalities = attrs.get("modalities") if isinstance(attrs.get("modalities"), dict) else {}
     n = attrs.get("n_frames")
+    if n is not None and (not isinstance(n, int) or isinstance(n, bool) or n < 0):
+        faults.append(f"scene {name}: attribute n_frames is {n!r}, not a frame count")
+        n = None
     H, W = grid_shape
-    members = set(group.array_keys())
     for spec in ARRAYS.values():
-        expected = spec.modality == "ogm" or modalities.get(spec.modality, False)
+        expected = spec.modality == "ogm" or bool(modalities.get(spec.modality, False))
+        meta = arrays.get(spec.name)
         if not expected:
-            if spec.name in members:
+            if meta is not None:
                 faults.append(f"scene {name}: array {spec.name!r} present but modality {spec.modality!r} is absent")
             continue
-        if spec.name not in members:
+        if meta is None:
             faults.append(f"scene {name}: array {spec.name!r} missing")
             continue
-        a = group[spec.name]
-        dims = tuple(a.metadata.dimension_names or ())
-        if dims != spec.dims:
-            faults.append(f"scene {name}: array {spec.name!r} has dimensions {dims}, expected {spec.dims}")
-        dt = a.dtype
-        ok_dtype = (dt.kind in "OUT" or str(dt).startswith("StringDType")) if spec.dtype == "str" \
-            else np.dtype(dt) == np.dtype(spec.dtype)
-        if not ok_dtype:
-            faults.append(f"scene {name}: array {spec.name!r} has dtype {dt}, expected {spec.dtype}")
-        if "time" in spec.dims and n is not None and a.shape[spec.dims.index("time")] != n:
-            faults.append(f"scene {name}: array {spec.name!r} has {a.shape[spec.dims.index('time')]} frames, "
+        shape = tuple(meta.get("shape") or ())
+        dims = tuple(meta.get("dimension_names") or ())
+        if dims != spec.dims or len(shape) != len(spec.dims):
+            faults.append(f"scene {name}: array {spec.name!r} has dimensions {dims} and shape {shape}, expected "
+                          f"{spec.dims}")
+            continue
+        if not _dtype_ok(meta.get("data_type"), spec):
+            faults.append(f"scene {name}: array {spec.name!r} has dtype {meta.get('data_type')}, expected {spec.dtype}")
+        if "time" in spec.dims and n is not None and shape[spec.dims.index("time")] != n:
+            faults.append(f"scene {name}: array {spec.name!r} has {shape[spec.dims.index('time')]} frames, "
                           f"attribute n_frames says {n}")
-        if spec.name == "ogm" and tuple(a.shape[1:]) != (H, W):
-            faults.append(f"scene {name}: ogm cells {tuple(a.shape[1:])} differ from the grid {H, W}")
-        if spec.name == "map" and tuple(a.shape[1:]) != (len(MAP_LAYERS), H, W):
-            faults.append(f"scene {name}: map shape {tuple(a.shape[1:])}, expected {(len(MAP_LAYERS), H, W)}")
-    if faults:
-        return faults
-    # Values.
-    ogm = group["ogm"][:]
-    if ogm.max(initial=0) > 254:
-        faults.append(f"scene {name}: ogm has values above 254 (probability > 1)")
-    pose = group["ego_pose"][:]
+        if spec.name == "ogm" and shape[1:] != (H, W):
+            faults.append(f"scene {name}: ogm cells {shape[1:]} differ from the store's grid {(H, W)}")
+        if spec.name == "map" and shape[1:] != (len(MAP_LAYERS), H, W):
+            faults.append(f"scene {name}: map shape {shape[1:]}, expected {(len(MAP_LAYERS), H, W)}")
+    return faults
+
+
+def scene_value_faults(name: str, group, modalities: dict, deep: bool = False) -> list[str]:
+    """Faults found from the values: poses rigid and finite, timestamps increasing, camera indices in
+    range (cheap: small arrays), and with ``deep`` every OGM and map value in range (reads them all).
+    ``group``: the scene's arrays by name (:class:`ogmkit.integrity.CheckedArray` or Zarr)."""
+    faults = []
+    pose = np.asarray(group["ego_pose"][:])
     if not np.isfinite(pose).all():
         faults.append(f"scene {name}: ego_pose has non-finite values")
     else:
@@ -141,16 +161,25 @@ def validate_scene(name: str, group, grid_shape: tuple) -> list[str]:
         err = np.abs(np.einsum("tij,tkj->tik", R, R) - np.eye(3)).max(initial=0)
         if err > 1e-4 or np.abs(pose[:, 3] - [0, 0, 0, 1]).max(initial=0) > 1e-9:
             faults.append(f"scene {name}: ego_pose is not a rigid transform (orthogonality error {err:.2g})")
-    ts = group["timestamp"][:]
+    ts = np.asarray(group["timestamp"][:])
     if len(ts) > 1 and not (np.diff(ts) > 0).all():
         faults.append(f"scene {name}: timestamps are not strictly increasing")
-    if modalities.get("map"):
-        mp = group["map"]
-        if mp[: min(len(ts), 4)].max(initial=0) > 1:
-            faults.append(f"scene {name}: map values outside 0/1")
     if modalities.get("camera"):
-        ci = group["camera_index"][:]
+        ci = np.asarray(group["camera_index"][:])
         nct = group["camera"].shape[0]
         if ci.min(initial=0) < 0 or ci.max(initial=0) >= nct:
             faults.append(f"scene {name}: camera_index outside [0, {nct})")
+    if deep:
+        ogm = group["ogm"]
+        step = max(1, int(ogm.chunks[0]))
+        for a in range(0, ogm.shape[0], step):
+            if np.asarray(ogm[a:a + step]).max(initial=0) > 254:
+                faults.append(f"scene {name}: ogm has values above 254 (probability > 1) in frames {a}..")
+                break
+        if modalities.get("map"):
+            mp = group["map"]
+            for a in range(0, mp.shape[0], step):
+                if np.asarray(mp[a:a + step]).max(initial=0) > 1:
+                    faults.append(f"scene {name}: map values outside 0/1 in frames {a}..")
+                    break
     return faults

@@ -9,7 +9,14 @@ Reliability rules:
   arrays are written and it is marked ``complete``; a directory rename is atomic, so a scene either
   exists complete or not at all, and a killed build leaves only ``.partial-*`` directories that the
   next build removes and redoes;
+* every chunk is written and listed, with its size and CRC-32, in the scene's manifest before the
+  rename; readers refuse a scene whose files do not match it (:mod:`ogmkit.integrity`);
 * consolidated metadata is rewritten after every scene.
+
+Reading: :func:`open_store` checks the root, :func:`list_scenes` the scene directories, and
+:func:`check_scene` one scene from metadata only (schema, grid, lengths, dtypes, manifest), so
+every reader (:class:`SceneReader`, ``lopr_models.data.StoreIndex``) refuses a damaged store before
+work starts, with one line naming the file and the problem.
 """
 from __future__ import annotations
 
@@ -18,13 +25,15 @@ import os
 import shutil
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .grid import GridSpec
 from .locks import DirLock, DirLocked
+from .integrity import CheckedArray, StoreReadError, checksum_faults, manifest_faults, write_manifest, zstd_with_checksum
 from .schema import ARRAYS, CAMERA_SIZE, FRAMES_PER_CHUNK, SCHEMA_VERSION, SchemaError, array_attrs, \
-    encode_ogm, validate_scene
+    encode_ogm, scene_metadata_faults, scene_value_faults
 
 PARTIAL_PREFIX = ".partial-"
 
@@ -50,6 +59,10 @@ def create_or_open(path: str | Path, grid: GridSpec, source_kind: str, overwrite
     """Open a store for writing, creating it if needed. An existing store must have the same grid."""
     zarr = _zarr()
     path = Path(path)
+    others = [c.name for c in path.iterdir() if c.name != ".ogmkit.lock"] if path.is_dir() else []
+    if others and not (path / "zarr.json").exists():
+        raise SchemaError(f"{path} is a non-empty folder that is not a store ({', '.join(sorted(others)[:3])}...); "
+                          "choose another --out")
     if overwrite and path.exists():
         for child in path.iterdir():
             if child.name != ".ogmkit.lock":
@@ -97,8 +110,10 @@ def clean_partials(path: str | Path) -> list[str]:
     return removed
 
 
-def write_scene(path: str | Path, name: str, arrays: dict, attrs: dict) -> None:
-    """Write one scene atomically: all arrays under a partial name, then mark complete and rename."""
+def write_scene_arrays(path: str | Path, name: str, arrays: dict, attrs: dict) -> None:
+    """Write one scene atomically: all arrays under a partial name (every chunk, checksummed), its
+    manifest, then mark it complete and rename. ``arrays`` must already follow the schema (the
+    public, checking writer is :func:`ogmkit.scene_writer.write_scene`)."""
     zarr = _zarr()
     path = Path(path)
     partial = path / "scenes" / f"{PARTIAL_PREFIX}{name}"
@@ -117,11 +132,13 @@ def write_scene(path: str | Path, name: str, arrays: dict, attrs: dict) -> None:
             chunks = [1] + list(value.shape[1:])
         dtype = str if spec.dtype == "str" else spec.dtype
         a = g.create_array(key, shape=value.shape, chunks=tuple(max(1, c) for c in chunks), dtype=dtype,
-                           dimension_names=spec.dims, fill_value=None if spec.dtype == "str" else 0)
+                           dimension_names=spec.dims, fill_value=None if spec.dtype == "str" else 0,
+                           compressors=zstd_with_checksum(), config={"write_empty_chunks": True})
         if value.size:
             a[...] = value
         a.attrs.update(array_attrs(spec))
     g.attrs.update(dict(attrs, n_frames=n, complete=False))
+    write_manifest(partial)
     g.attrs["complete"] = True
     if final.exists():
         shutil.rmtree(final)
@@ -136,46 +153,162 @@ def consolidate(path: str | Path) -> None:
         zarr.consolidate_metadata(str(path))
 
 
+def read_json_file(path: Path, what: str) -> dict:
+    """A JSON object file of a store; :class:`SchemaError` naming the file when absent or unreadable."""
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SchemaError(f"{path} is missing ({what})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SchemaError(f"{path}: not JSON ({what}; {e})") from None
+    except OSError as e:
+        raise SchemaError(f"{path}: cannot be read ({what}; {e.strerror})") from None
+    if not isinstance(d, dict):
+        raise SchemaError(f"{path}: not a JSON object ({what})")
+    return d
+
+
 def open_store(path: str | Path):
-    """Open a store read-only after checking it is an ogmkit store of this schema version."""
+    """Open a store read-only after checking its root: an ogmkit store of this schema version with
+    a well-formed ``grid``. Scenes are checked when a reader selects them (:func:`check_scene`)."""
     zarr = _zarr()
     path = Path(path)
-    if not (path / "zarr.json").exists():
-        raise SchemaError(f"{path}: not a Zarr store (no zarr.json)")
+    if not path.exists():
+        raise SchemaError(f"{path} does not exist")
+    if not path.is_dir():
+        raise SchemaError(f"{path} is a file, not a store (a Zarr directory)")
+    meta = read_json_file(path / "zarr.json", "the store's root metadata; not a Zarr store?")
+    attrs = meta.get("attributes") or {}
+    if meta.get("node_type") != "group" or attrs.get("created_by") not in ("ogmkit", None):
+        raise SchemaError(f"{path / 'zarr.json'}: not an ogmkit store")
+    if attrs.get("schema_version") != SCHEMA_VERSION:
+        older = isinstance(attrs.get("schema_version"), int) and attrs["schema_version"] < SCHEMA_VERSION
+        raise SchemaError(f"{path}: schema_version {attrs.get('schema_version')!r}, this ogmkit reads "
+                          f"{SCHEMA_VERSION}" + ("; rebuild it (older stores have no chunk manifests)" if older else ""))
+    if "grid" not in attrs:
+        raise SchemaError(f"{path / 'zarr.json'}: root attribute 'grid' missing")
+    try:
+        GridSpec.from_attr(attrs["grid"])
+    except Exception as e:  # noqa: BLE001
+        raise SchemaError(f"{path / 'zarr.json'}: root attribute 'grid' is malformed ({e})") from None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         root = zarr.open_group(str(path), mode="r", use_consolidated=False)
-    attrs = dict(root.attrs)
-    if attrs.get("schema_version") != SCHEMA_VERSION:
-        raise SchemaError(f"{path}: schema_version {attrs.get('schema_version')!r}, this ogmkit reads "
-                          f"{SCHEMA_VERSION}")
-    if "grid" not in attrs:
-        raise SchemaError(f"{path}: root attribute 'grid' missing")
     return root
 
 
-def validate_store(path: str | Path) -> list[str]:
-    """All faults of a store (empty list: valid)."""
+def store_path_of(root) -> Path:
+    """The directory of an opened store."""
+    return Path(str(getattr(root.store, "root", root.store)))
+
+
+def list_scenes(path: str | Path) -> list[str]:
+    """The complete scenes of a store, refusing scene directories that are damaged (no readable
+    ``zarr.json``, not marked complete); builds in progress (``.partial-*``) are ignored."""
+    d = Path(path) / "scenes"
+    if not d.is_dir():
+        raise SchemaError(f"{d} is missing (the store has no scenes group)")
+    out = []
+    for child in sorted(d.iterdir()):
+        if not child.is_dir() or child.name.startswith("."):
+            continue
+        attrs = read_json_file(child / "zarr.json", f"scene {child.name}").get("attributes") or {}
+        if attrs.get("complete") is not True:
+            raise SchemaError(f"{child}: scene not marked complete (damaged, or written by another tool)")
+        out.append(child.name)
+    return out
+
+
+def read_scene_metadata(path: str | Path, name: str) -> tuple[dict, dict]:
+    """``(attrs, arrays)`` of a scene from its JSON files: the group attributes, and per array
+    present its Zarr metadata. Raises :class:`SchemaError` naming a file that is not readable."""
+    scene_dir = Path(path) / "scenes" / name
+    if not scene_dir.is_dir():
+        have = list_scenes(path) if (Path(path) / "scenes").is_dir() else []
+        raise KeyError(f"scene {name!r} is not in {path} (scenes: {', '.join(have) or 'none'})")
+    attrs = read_json_file(scene_dir / "zarr.json", f"scene {name}").get("attributes") or {}
+    arrays = {}
+    for child in sorted(scene_dir.iterdir()):
+        if child.is_dir() and not child.name.startswith("."):
+            meta = read_json_file(child / "zarr.json", f"array {child.name} of scene {name}")
+            if meta.get("node_type") == "array":
+                arrays[child.name] = meta
+    return attrs, arrays
+
+
+def scene_faults(path: str | Path, name: str, grid_shape: tuple) -> list[str]:
+    """Every fault of a scene visible without reading chunks: metadata and the manifest."""
+    try:
+        attrs, arrays = read_scene_metadata(path, name)
+    except SchemaError as e:
+        return [str(e)]
+    faults = [f"{Path(path)}: {f}" for f in scene_metadata_faults(name, attrs, arrays, grid_shape)]
+    return faults + manifest_faults(Path(path) / "scenes" / name)
+
+
+def check_scene(path: str | Path, name: str, grid_shape: tuple) -> tuple[dict, dict]:
+    """``(attrs, arrays)`` of a scene (:func:`read_scene_metadata`) after checking it from metadata
+    only (:func:`scene_faults`); :class:`SchemaError` with the first fault (and how many more)."""
+    faults = scene_faults(path, name, grid_shape)
+    if faults:
+        more = f" (and {len(faults) - 1} more faults; `ogmkit validate {path}` lists them)" if len(faults) > 1 else ""
+        raise SchemaError(faults[0] + more)
+    return read_scene_metadata(path, name)
+
+
+def rebuild_hint(path: str | Path, name: str, source_kind: str | None) -> str:
+    """What to do about a damaged scene."""
+    if source_kind in ("nuscenes", "waymo", "synthetic"):
+        kind = "nuscenes" if source_kind == "synthetic" else source_kind
+        return f"rebuild it: `ogmkit build {kind} --out {path} --scene {name}` redoes a damaged scene"
+    return f"write scene {name} again (ogmkit.store.write_scene or `ogmkit import`)"
+
+
+def validate_store(path: str | Path, deep: bool = False) -> list[str]:
+    """All faults of a store (empty list: valid). Metadata, completeness (every file the manifests
+    list, with its size) and the small arrays' values; ``deep`` also verifies every file's checksum
+    and decodes every chunk, checking OGM and map value ranges."""
     path = Path(path)
     try:
         root = open_store(path)
     except SchemaError as e:
         return [str(e)]
-    faults = []
-    try:
-        grid = GridSpec.from_attr(root.attrs["grid"])
-    except Exception as e:  # noqa: BLE001
-        return [f"{path}: root attribute 'grid' is malformed: {e}"]
+    grid = GridSpec.from_attr(root.attrs["grid"])
     scenes_dir = path / "scenes"
-    partials = [c.name for c in scenes_dir.iterdir() if c.name.startswith(PARTIAL_PREFIX)] if scenes_dir.exists() else []
-    for p in partials:
-        faults.append(f"scene {p[len(PARTIAL_PREFIX):]}: incomplete (left by an interrupted build; rerun the build)")
-    names = [c.name for c in sorted(scenes_dir.iterdir()) if c.is_dir() and not c.name.startswith(".")] \
-        if scenes_dir.exists() else []
+    if not scenes_dir.is_dir():
+        return [f"{scenes_dir} is missing (the store has no scenes group)"]
+    faults = [f"scene {c.name[len(PARTIAL_PREFIX):]}: incomplete (left by an interrupted build; rerun the build)"
+              for c in sorted(scenes_dir.iterdir()) if c.name.startswith(PARTIAL_PREFIX)]
+    names = [c.name for c in sorted(scenes_dir.iterdir()) if c.is_dir() and not c.name.startswith(".")]
     if not names:
         faults.append(f"{path}: no scenes")
     for name in names:
-        faults += validate_scene(name, root[f"scenes/{name}"], grid.shape)
+        found = scene_faults(path, name, grid.shape)
+        if deep:
+            found += checksum_faults(scenes_dir / name)
+        if not found:
+            try:
+                reader = SceneReader(root, name, checked=True)
+                found = [f"{path}: {f}" for f in scene_value_faults(name, reader.group, reader.modalities, deep=deep)]
+                if deep:
+                    found += _decode_all(reader)
+            except SchemaError as e:
+                found = [str(e)]
+        faults += found
+    return faults
+
+
+def _decode_all(reader: "SceneReader") -> list[str]:
+    """Decode every chunk of every array of a scene (one fault per array that fails)."""
+    faults = []
+    for key in reader.group.array_keys():
+        a = reader.group[key]
+        step = max(1, int(a.chunks[0])) if a.shape else 1
+        try:
+            for i in range(0, max(a.shape[0], 1) if a.shape else 1, step):
+                a[i:i + step] if a.shape else a[()]
+        except StoreReadError as e:
+            faults.append(str(e))
     return faults
 
 
@@ -197,18 +330,57 @@ def store_info(path: str | Path) -> dict:
                 scenes=scenes, frames=sum(s["frames"] or 0 for s in scenes), bytes=total)
 
 
-class SceneReader:
-    """Read one scene of a store: decoded OGMs, poses, modalities and planned trajectories."""
+class CheckedGroup:
+    """The arrays of one scene as :class:`~ogmkit.integrity.CheckedArray` (``group["ogm"]``)."""
 
-    def __init__(self, root, name: str):
+    def __init__(self, group, scene_dir: Path, store: Path, name: str, remedy: str):
+        self._group, self._dir, self._store, self._name, self.remedy = group, scene_dir, store, name, remedy
+        self.attrs = dict(group.attrs)
+        self._arrays: dict[str, CheckedArray] = {}
+
+    def array_keys(self):
+        return sorted(self._group.array_keys())
+
+    def __contains__(self, key: str) -> bool:
+        return key in set(self._group.array_keys())
+
+    def __getitem__(self, key: str) -> CheckedArray:
+        if key not in self._arrays:
+            try:
+                arr = self._group[key]
+            except KeyError:
+                raise SchemaError(f"{self._dir}: scene {self._name} has no array {key!r}") from None
+            self._arrays[key] = CheckedArray(arr, self._dir / key, f"store {self._store}, scene {self._name}, "
+                                                                  f"array {key}", self.remedy)
+        return self._arrays[key]
+
+
+def checked_group(root, name: str, source_kind: Any = None) -> CheckedGroup:
+    """The arrays of scene ``name`` of an opened store, read through :class:`CheckedArray`."""
+    path = store_path_of(root)
+    group = root[f"scenes/{name}"]
+    kind = group.attrs.get("source") or source_kind or root.attrs.get("source_kind")
+    return CheckedGroup(group, path / "scenes" / name, path, name, rebuild_hint(path, name, kind))
+
+
+class SceneReader:
+    """Read one scene of a store: decoded OGMs, poses, modalities and planned trajectories.
+
+    Opening checks the scene from metadata (:func:`check_scene`); every read goes through
+    :class:`~ogmkit.integrity.CheckedArray` (an absent or corrupt chunk is an error, never zeros).
+    """
+
+    def __init__(self, root, name: str, checked: bool = False):
         self.name = name
-        try:
-            self.group = root[f"scenes/{name}"]
-        except KeyError:
-            have = sorted(root["scenes"].group_keys()) if "scenes" in root else []
-            raise KeyError(f"scene {name!r} is not in the store (scenes: {', '.join(have) or 'none'})") from None
-        self.attrs = dict(self.group.attrs)
+        path = store_path_of(root)
         self.grid = GridSpec.from_attr(root.attrs["grid"])
+        if not checked:
+            check_scene(path, name, self.grid.shape)
+        elif not (path / "scenes" / name).is_dir():
+            raise KeyError(f"scene {name!r} is not in {path}")
+        self.group = checked_group(root, name)
+        self.attrs = self.group.attrs
+        self.modalities = dict(self.attrs.get("modalities") or {})
 
     @property
     def n_frames(self) -> int:
@@ -231,7 +403,7 @@ class SceneReader:
 
     def camera_images(self, t: int) -> np.ndarray:
         """The six images nearest in time to frame ``t``: (camera, 3, 224, 224) uint8."""
-        if not self.attrs.get("modalities", {}).get("camera"):
+        if not self.modalities.get("camera"):
             raise KeyError(f"scene {self.name} has no cameras")
         idx = self.group["camera_index"][t]
         cams = self.group["camera"]
@@ -239,5 +411,12 @@ class SceneReader:
 
 
 __all__ = ["StoreLock", "StoreLocked", "create_or_open", "complete_scenes", "clean_partials", "write_scene",
-           "consolidate", "open_store", "validate_store", "store_info", "SceneReader", "CAMERA_SIZE",
-           "encode_ogm"]
+           "write_scene_arrays", "consolidate", "open_store", "list_scenes", "read_scene_metadata", "scene_faults",
+           "check_scene", "checked_group", "validate_store", "store_info", "SceneReader", "StoreReadError",
+           "SchemaError", "CAMERA_SIZE", "encode_ogm"]
+
+
+def write_scene(*args, **kwargs):
+    """Write your own scene (see :func:`ogmkit.scene_writer.write_scene`)."""
+    from .scene_writer import write_scene as _write
+    return _write(*args, **kwargs)

@@ -184,6 +184,10 @@ def test_lopr_eval_errors(synth_store, tmp_path, args, message):
 def test_lopr_eval_bad_store(tmp_path):
     res = runner.invoke(app, ["eval", "--data", str(tmp_path / "missing.zarr"), "--models", "fixed_frame",
                               "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "missing.zarr does not exist" in _flat(res.output)
+    (tmp_path / "empty.zarr").mkdir()
+    res = runner.invoke(app, ["eval", "--data", str(tmp_path / "empty.zarr"), "--models", "fixed_frame",
+                              "--out", str(tmp_path)])
     assert res.exit_code == 2 and "not a Zarr store" in _flat(res.output)
 
 

@@ -8,7 +8,8 @@
     lopr recipe run recipes/NAME.json --out DIR
 
 Every command that takes a model accepts a registered name, a checkpoint directory or a run directory.
-Errors a user can fix end with a one-line ``error: ...`` on stderr and exit code 2.
+Errors a user can fix end with a one-line ``error: ...`` on stderr and exit code 2 (``--debug``: the
+traceback); see :mod:`ogmkit.cli.errors`.
 """
 from __future__ import annotations
 
@@ -54,5 +55,13 @@ app.command("predict")(predict)
 app.add_typer(train_app, name="train")
 app.add_typer(recipe_app, name="recipe")
 
+def main(argv=None) -> None:
+    """The ``lopr`` program: errors end in one line (``--debug`` or LOPR_DEBUG=1: with the traceback)."""
+    from ogmkit.cli.errors import run_cli
+
+    from ..checkpoint import CheckpointError  # noqa: F401  (a ValueError: reported as a user error)
+    run_cli(app, "lopr", argv, env="LOPR_DEBUG")
+
+
 if __name__ == "__main__":
-    app()
+    main()

@@ -1,4 +1,4 @@
 """``python -m lopr_models.cli ...`` (what ``torchrun ... -m lopr_models.cli train ...`` runs)."""
-from . import app
+from . import main
 
-app()
+main()

@@ -15,7 +15,6 @@ Handles are per process: the index can be pickled to DataLoader workers, which r
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,10 +48,6 @@ class SceneEntry:
         return (self.store, self.name)
 
 
-def _json(path: Path) -> dict:
-    return json.loads(path.read_text())
-
-
 class StoreIndex:
     """Stores, grid, split and scenes (see the module docstring).
 
@@ -67,7 +62,7 @@ class StoreIndex:
     def __init__(self, stores: str | os.PathLike | Sequence[str | os.PathLike], split: str | None = None,
                  split_kind: str = "auto", scenes: Sequence[str] | None = None):
         from ogmkit.splits import SplitError, scenes_of_split
-        from ogmkit.store import complete_scenes, open_store
+        from ogmkit.store import list_scenes, open_store
 
         if isinstance(stores, (str, os.PathLike)):
             stores = [stores]
@@ -88,7 +83,7 @@ class StoreIndex:
             elif g.to_attr() != self.grid.to_attr():
                 raise ValueError(f"{path} has grid {g.to_attr()}, unlike {self.stores[0]} ({self.grid.to_attr()})")
             self.root_attrs.append(attrs)
-            available = complete_scenes(path)
+            available = list_scenes(path)
             chosen = list(available)
             if split is not None:
                 kind = attrs.get("source_kind", "nuscenes") if split_kind == "auto" else split_kind
@@ -106,7 +101,7 @@ class StoreIndex:
                                    f"(scenes: {', '.join(available) or 'none'})")
                 wanted = set(scenes)
                 chosen = [s for s in chosen if s in wanted]
-            self.scenes += [self._entry(si, path, name) for name in chosen]
+            self.scenes += [self._entry(si, path, name, g.shape) for name in chosen]
         if not self.scenes:
             raise NoScenesError(f"no scene selected from {', '.join(map(str, self.stores))}"
                                 + (f" by split {split!r}" if split else ""))
@@ -114,10 +109,12 @@ class StoreIndex:
         self._pid: int | None = None
 
     @staticmethod
-    def _entry(si: int, path: Path, name: str) -> SceneEntry:
-        a = _json(path / "scenes" / name / "zarr.json").get("attributes", {})
-        ogm = _json(path / "scenes" / name / "ogm" / "zarr.json")
-        chunks = ogm.get("chunk_grid", {}).get("configuration", {}).get("chunk_shape", [0])
+    def _entry(si: int, path: Path, name: str, grid_shape: tuple) -> SceneEntry:
+        """The scene's entry, after checking it from metadata (schema, lengths, manifest)."""
+        from ogmkit.store import check_scene
+
+        a, arrays = check_scene(path, name, grid_shape)
+        chunks = arrays["ogm"].get("chunk_grid", {}).get("configuration", {}).get("chunk_shape", [0])
         return SceneEntry(store=si, name=name, n_frames=int(a["n_frames"]), rate_hz=float(a.get("rate_hz") or 0.0),
                           location=a.get("location"), chunk_frames=int(chunks[0]) or 1,
                           modalities=dict(a.get("modalities") or {}),
@@ -167,12 +164,15 @@ class StoreIndex:
         return self._handles[key]
 
     def array(self, scene: SceneEntry | tuple[int, str], name: str):
-        """Array ``name`` (``ogm``, ``ego_pose``, ``map``, ``camera``...) of a scene, opened once per process."""
+        """Array ``name`` (``ogm``, ``ego_pose``, ``map``, ``camera``...) of a scene, opened once per
+        process, read through :class:`ogmkit.integrity.CheckedArray` (absent or corrupt chunks raise)."""
         store, scene_name = scene.key if isinstance(scene, SceneEntry) else scene
         root = self.root(store)                            # resets the handles in a new process
         key = (store, scene_name, name)
         if key not in self._handles:
-            self._handles[key] = root[f"scenes/{scene_name}/{name}"]
+            from ogmkit.store import checked_group
+
+            self._handles[key] = checked_group(root, scene_name, self.source_kind(store))[name]
         return self._handles[key]
 
     def __len__(self) -> int:

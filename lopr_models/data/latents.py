@@ -119,8 +119,10 @@ class LatentWindowDataset(Dataset):
         if missing:
             raise KeyError(f"{self.latents} has no latents for scene(s) {', '.join(missing)} of {self.store}; "
                            "run `lopr encode` on this store")
+        from .latent_store import latent_scene
+
         for name in self.scene_names:
-            g = root[f"scenes/{name}"]
+            g = latent_scene(root, self.latents, name)
             r = SceneReader(src, name)
             n = int(g.attrs.get("n_frames", -1))
             if n != r.n_frames or g["mu"].shape[0] != r.n_frames:
@@ -137,7 +139,9 @@ class LatentWindowDataset(Dataset):
         k = (name, key)
         a = self._cache.get(k)
         if a is None:
-            a = np.asarray(self._latent_root()[f"scenes/{name}/{key}"][:], dtype=np.float32)
+            from .latent_store import latent_scene
+
+            a = np.asarray(latent_scene(self._latent_root(), self.latents, name)[key][:], dtype=np.float32)
             self._cache[k] = a
         return a
 

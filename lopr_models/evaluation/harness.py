@@ -174,6 +174,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
     gif_dir = Path(out) / "gifs" if (out is not None and gifs > 0) else None
     speed_input = None
     grid = None
+    evaluated = False
     for h in horizons:
         try:
             ds = OGMSequenceDataset(store, split=split, split_kind=split_kind, observed=observed, future=int(h),
@@ -186,6 +187,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
                 r.horizons[int(h)] = HorizonMetrics(int(h), observed, note=str(e))
             continue
         grid = ds.grid
+        evaluated = True
         n = len(ds)
         idx = np.arange(n)
         if max_sequences is not None and max_sequences < n:
@@ -253,6 +255,9 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         from ogmkit.store import open_store
         H, W = GridSpec.from_attr(open_store(store).attrs["grid"]).shape
         speed_input = torch.full((1, observed, H, W), 0.5)
+    if not evaluated:                 # every horizon skipped: no table of n/a with exit 0
+        notes = sorted({m.note for r in results for m in r.horizons.values() if m.note})
+        raise NoWindowsError(f"nothing to evaluate: {'; '.join(notes)}")
     # Reconstruction IS of each model's latent space: the VAE-GAN itself, or the one a LOPR model decodes with.
     recon_scenes = sorted({name for (_, name) in ds.scene_info}) if "ds" in locals() else None
     for (label, _, model), r in zip(loaded, results):

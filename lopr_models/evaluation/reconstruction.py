@@ -38,7 +38,7 @@ def reconstruction_is(model, store, scenes: Sequence[str] | None = None, max_fra
         "n_frames", "scenes", "rate_hz", "k"}`` (means and standard errors over frames; IS: lower is
         better).
     """
-    from ogmkit.store import SceneReader, complete_scenes, open_store
+    from ogmkit.store import SceneReader, list_scenes, open_store
 
     from ..checkpoint import load_model
     from ..metrics import image_similarity
@@ -53,7 +53,7 @@ def reconstruction_is(model, store, scenes: Sequence[str] | None = None, max_fra
     model.eval()
     if isinstance(store, (str, os.PathLike)):
         root = open_store(store)
-        names = list(scenes) if scenes is not None else complete_scenes(store)
+        names = list(scenes) if scenes is not None else list_scenes(store)
     else:
         root = store
         names = list(scenes) if scenes is not None else sorted(root["scenes"].group_keys())

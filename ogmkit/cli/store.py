@@ -34,12 +34,20 @@ def info(store: Annotated[Path, typer.Argument(help="A store written by ogmkit b
     Console().print(t)
 
 
-def validate(store: Annotated[Path, typer.Argument(help="A store written by ogmkit build.")]):
-    """Check schema, shapes, dtypes, value ranges and completeness; exit 1 listing every fault."""
+def validate(store: Annotated[Path, typer.Argument(help="A store written by ogmkit build.")],
+             deep: Annotated[bool, typer.Option("--deep", help="Also verify every chunk's checksum and decode every "
+                                                              "chunk (reads the whole store).")] = False):
+    """Check schema, grid, shapes, dtypes, lengths and completeness (every chunk the writer wrote, with
+    its size), and the poses and timestamps; exit 1 listing every fault."""
+    import time
+
     from ..store import validate_store
-    faults = validate_store(store)
+    t0 = time.perf_counter()
+    faults = validate_store(store, deep=deep)
     if faults:
         for f in faults:
             typer.echo(f"FAULT: {f}", err=True)
+        typer.echo(f"{store}: {len(faults)} fault(s)", err=True)
         raise typer.Exit(1)
-    typer.echo(f"{store}: valid")
+    typer.echo(f"{store}: valid{' (deep: every chunk decoded and checksummed)' if deep else ''} "
+               f"in {time.perf_counter() - t0:.1f} s")

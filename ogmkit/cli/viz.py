@@ -47,7 +47,8 @@ def scene(
         path = render_scene(store, scene, out, parse_frames(frames), cameras=cameras, maps=maps,
                             trajectory_s=trajectory, stride=stride, fps=fps)
     except (SchemaError, KeyError, ValueError) as e:
-        typer.echo(f"error: {e}", err=True)
+        from .errors import one_line
+        typer.echo(f"error: {one_line(e)}", err=True)
         raise typer.Exit(2)
     typer.echo(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
 
