@@ -85,11 +85,13 @@ def write_manifest(group_dir: str | os.PathLike) -> dict:
     return counts
 
 
-def _manifests(group_dir: Path) -> dict[Path, dict]:
-    """Per array directory, its chunk manifest; :class:`SchemaError` when one is absent."""
+def _manifests(group_dir: Path, metas: dict | None = None) -> dict[Path, dict]:
+    """Per array directory, its chunk manifest (from ``metas``, the arrays' parsed metadata by name,
+    when the caller has read them already); :class:`SchemaError` when one is absent."""
     out = {}
     for d in _array_dirs(group_dir):
-        chunks = (_read_meta(d).get("attributes") or {}).get(MANIFEST_KEY)
+        meta = metas[d.name] if metas is not None and d.name in metas else _read_meta(d)
+        chunks = (meta.get("attributes") or {}).get(MANIFEST_KEY)
         if not isinstance(chunks, dict):
             raise SchemaError(f"{d / 'zarr.json'} has no chunk manifest (attribute {MANIFEST_KEY!r}); the array "
                               "was not written by ogmkit or its metadata was replaced")
@@ -97,24 +99,25 @@ def _manifests(group_dir: Path) -> dict[Path, dict]:
     return out
 
 
-def manifest_faults(group_dir: str | os.PathLike) -> list[str]:
+def manifest_faults(group_dir: str | os.PathLike, metas: dict | None = None) -> list[str]:
     """Chunk files the manifests list that are absent or of another size (metadata only: one stat
-    each)."""
+    each). ``metas``: the arrays' metadata by name, when already read."""
     try:
-        manifests = _manifests(Path(group_dir))
+        manifests = _manifests(Path(group_dir), metas)
     except SchemaError as e:
         return [str(e)]
     faults = []
+    stat = os.stat
     for d, chunks in manifests.items():
+        base = f"{d}/"                      # plain strings: pathlib would triple the cost of a stat
         for rel, entry in chunks.items():
-            p = d / rel
             try:
-                have = p.stat().st_size
+                have = stat(base + rel).st_size
             except FileNotFoundError:
-                faults.append(f"{p} is missing (the array's manifest lists it)")
+                faults.append(f"{base}{rel} is missing (the array's manifest lists it)")
                 continue
             if have != entry[0]:
-                faults.append(f"{p} has {have} bytes, the manifest says {entry[0]} (truncated or overwritten)")
+                faults.append(f"{base}{rel} has {have} bytes, the manifest says {entry[0]} (truncated or overwritten)")
     return faults
 
 

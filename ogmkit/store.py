@@ -236,24 +236,28 @@ def read_scene_metadata(path: str | Path, name: str) -> tuple[dict, dict]:
     return attrs, arrays
 
 
-def scene_faults(path: str | Path, name: str, grid_shape: tuple) -> list[str]:
-    """Every fault of a scene visible without reading chunks: metadata and the manifest."""
+def _scene_faults(path: str | Path, name: str, grid_shape: tuple) -> tuple[list[str], tuple[dict, dict] | None]:
     try:
         attrs, arrays = read_scene_metadata(path, name)
     except SchemaError as e:
-        return [str(e)]
+        return [str(e)], None
     faults = [f"{Path(path)}: {f}" for f in scene_metadata_faults(name, attrs, arrays, grid_shape)]
-    return faults + manifest_faults(Path(path) / "scenes" / name)
+    return faults + manifest_faults(Path(path) / "scenes" / name, arrays), (attrs, arrays)
+
+
+def scene_faults(path: str | Path, name: str, grid_shape: tuple) -> list[str]:
+    """Every fault of a scene visible without reading chunks: metadata and the manifest."""
+    return _scene_faults(path, name, grid_shape)[0]
 
 
 def check_scene(path: str | Path, name: str, grid_shape: tuple) -> tuple[dict, dict]:
     """``(attrs, arrays)`` of a scene (:func:`read_scene_metadata`) after checking it from metadata
     only (:func:`scene_faults`); :class:`SchemaError` with the first fault (and how many more)."""
-    faults = scene_faults(path, name, grid_shape)
+    faults, meta = _scene_faults(path, name, grid_shape)
     if faults:
         more = f" (and {len(faults) - 1} more faults; `ogmkit validate {path}` lists them)" if len(faults) > 1 else ""
         raise SchemaError(faults[0] + more)
-    return read_scene_metadata(path, name)
+    return meta
 
 
 def rebuild_hint(path: str | Path, name: str, source_kind: str | None) -> str:
@@ -303,7 +307,8 @@ def _decode_all(reader: "SceneReader") -> list[str]:
     faults = []
     for key in reader.group.array_keys():
         a = reader.group[key]
-        step = max(1, int(a.chunks[0])) if a.shape else 1
+        per_chunk = int(np.prod(a.chunks)) * np.dtype(a.dtype).itemsize if a.dtype != object else 1 << 16
+        step = max(1, int(a.chunks[0]) * max(1, (64 << 20) // max(per_chunk, 1))) if a.shape else 1
         try:
             for i in range(0, max(a.shape[0], 1) if a.shape else 1, step):
                 a[i:i + step] if a.shape else a[()]

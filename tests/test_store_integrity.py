@@ -217,3 +217,23 @@ def test_build_redoes_a_scene_whose_files_no_longer_match(synth_nuscenes, tmp_pa
     p.write_bytes(bytes(b))                          # same size: redone because the scene is named
     reps = build_store(spec, out, cfg, scenes=["synth-0000"])
     assert [r.status for r in reps] == ["built"] and validate_store(out, deep=True) == []
+
+
+def test_a_failed_encode_leaves_nothing_a_later_run_takes_as_done(own_store, vaegan_ckpt, tmp_path):
+    from lopr_models.data.latent_store import open_latents
+    from lopr_models.encode import encode_store
+
+    p = _first_chunk(own_store, "drive-1")
+    b = bytearray(p.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    p.write_bytes(bytes(b))                          # drive-0 encodes, drive-1 does not decode
+    out = tmp_path / "lat.zarr"
+    with pytest.raises(StoreReadError, match="drive-1"):
+        encode_store(vaegan_ckpt, own_store, out, dtype="float32")
+    scenes = sorted(c.name for c in (out / "scenes").iterdir() if c.is_dir())
+    assert scenes == ["drive-0"], scenes             # no half-written drive-1
+    assert sorted(open_latents(out)["scenes"].group_keys()) == ["drive-0"]
+    fresh = tmp_path / "fresh.zarr"
+    with pytest.raises(StoreReadError):
+        encode_store(vaegan_ckpt, own_store, fresh, scenes=["drive-1"], dtype="float32")
+    assert not fresh.exists(), "a latent store with no scene was left behind"
