@@ -20,6 +20,10 @@ A store is a Zarr (v3) group::
 The ``view`` axis follows the scene attribute ``camera_channels`` (nuScenes: CAM_FRONT, CAM_FRONT_LEFT,
 CAM_FRONT_RIGHT, CAM_BACK, CAM_BACK_LEFT, CAM_BACK_RIGHT).
 
+Every array is written whole (every chunk, Zstandard with content checksums) and its metadata lists
+its chunk files with their sizes and CRC-32 (attribute ``ogmkit_chunks``; :mod:`ogmkit.integrity`),
+so that readers can tell a complete scene from a damaged one without reading the data.
+
 Dimension names are stored as Zarr v3 ``dimension_names``, so ``xarray.open_zarr(store,
 group="scenes/<name>")`` opens every scene and decodes ``ogm`` to probabilities with its CF
 ``scale_factor``. Cameras are stored at their own rate with an index (``camera_index``), not copied
