@@ -17,9 +17,16 @@ A checkpoint is a directory:
   bytes, ``None``, ``torch.dtype`` / ``torch.device`` / ``torch.Size`` and containers of those. It is
   checked when saving and read with ``torch.load(weights_only=True)``.
 
-Loading never unpickles arbitrary objects: it reads JSON, safetensors and ``weights_only`` pickles.
-``config.json`` is written last, so a directory that has one is complete. Older checkpoints holding
-``model.pt`` (a ``weights_only`` state dict) still load.
+Loading never unpickles arbitrary objects: it reads JSON, safetensors and ``weights_only`` pickles;
+a directory holding only a pickle (``model.pt``, ``*.ckpt``... of another program) is refused, not
+loaded. ``config.json`` is written last, so a directory that has one is complete. Older checkpoints
+holding ``model.pt`` (a ``weights_only`` state dict) still load.
+
+A damaged checkpoint raises :class:`CheckpointError` (a ValueError) whose one-line message names the
+file and the problem: ``.../model.safetensors: truncated or not a safetensors file (...)``,
+``.../model.safetensors: weights do not fit vaegan (2 missing keys e.g. ..., 1 unexpected e.g. ...)``,
+``.../config.json: config.image_size must be int, got str 'abc'``. A path that does not exist raises
+``FileNotFoundError`` naming it.
 
 A *run directory* (:class:`lopr_models.training.RunDir`) holds ``checkpoints/step_NNNNNNNN/`` and
 ``checkpoints/latest``; :func:`resolve_checkpoint` turns one into its latest complete checkpoint.
@@ -29,15 +36,18 @@ from __future__ import annotations
 import collections
 import json
 import os
+import pickle
 from pathlib import Path
 from typing import Any, Callable
 
 from .models import get_model_entry, list_models
-from .registry import UnknownModelError, config_from_dict, config_to_dict
+from .registry import ConfigError, ModelEntry, UnknownModelError, config_from_dict, config_to_dict
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "CONFIG_FILE", "SAFETENSORS_FILE", "EMA_FILE", "TRAINING_STATE_FILE",
            "save_checkpoint", "load_checkpoint", "load_training_state", "read_checkpoint_config",
-           "resolve_checkpoint", "is_checkpoint", "load_model", "describe_model", "CheckpointError"]
+           "checkpoint_model_config", "resolve_checkpoint", "is_checkpoint", "load_model", "describe_model",
+           "CheckpointError", "CheckpointNotFound", "CheckpointModelUnknown", "CheckpointConfigInvalid",
+           "CheckpointWeightsMismatch", "CheckpointUnsafe"]
 
 FORMAT = "lopr_models.checkpoint"
 FORMAT_VERSION = 1
@@ -50,8 +60,34 @@ CHECKPOINT_PREFIX = "step_"
 WEIGHTS_CHOICES = ("auto", "ema", "raw")
 
 
+PICKLE_SUFFIXES = (".pt", ".pth", ".ckpt", ".pkl", ".pickle", ".bin")
+
+
 class CheckpointError(ValueError):
-    """A path that is not a usable checkpoint; the message names the file and the problem."""
+    """A path that is not a usable checkpoint; the one-line message names the file and the problem.
+
+    The subclasses below also derive from the exception the same failure raised before this class
+    existed, so that older ``except`` clauses still catch them."""
+
+
+class CheckpointNotFound(CheckpointError, FileNotFoundError):
+    """An existing directory that holds no complete checkpoint (no ``config.json``)."""
+
+
+class CheckpointModelUnknown(CheckpointError, UnknownModelError):
+    """``config.json`` names a model that is not registered."""
+
+
+class CheckpointConfigInvalid(CheckpointError, ConfigError):
+    """A config in ``config.json`` or ``training_state.pt`` that does not fit its dataclass."""
+
+
+class CheckpointWeightsMismatch(CheckpointError, RuntimeError):
+    """Weights of another model: missing / unexpected keys or other shapes (strict loading)."""
+
+
+class CheckpointUnsafe(CheckpointError, pickle.UnpicklingError):
+    """A pickle ``torch.load(weights_only=True)`` refuses to read (it is never read otherwise)."""
 
 
 def _qualname(obj: Any) -> str:
@@ -182,28 +218,57 @@ def _run_checkpoints(run: Path) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
-def resolve_checkpoint(path: str | os.PathLike) -> Path:
-    """A checkpoint directory as it is, or a run directory's latest complete checkpoint (the one
-    ``checkpoints/latest`` names, else the newest ``checkpoints/step_*``)."""
-    p = Path(path)
-    if is_checkpoint(p):
-        return p
+def _pickles(p: Path) -> list[str]:
+    return sorted(f.name for f in p.iterdir() if f.is_file() and f.suffix.lower() in PICKLE_SUFFIXES)
+
+
+def _not_a_checkpoint(p: Path) -> Exception:
+    """Why the existing path ``p`` is neither a checkpoint nor a run directory with checkpoints."""
+    never = "pickled checkpoints are never loaded (unpickling can run any code)"
+    if p.is_file():
+        if p.suffix.lower() in PICKLE_SUFFIXES:
+            return CheckpointError(f"{p}: a pickle file, not a lopr_models checkpoint directory; {never}")
+        if p.name in (CONFIG_FILE, SAFETENSORS_FILE, EMA_FILE, TRAINING_STATE_FILE):
+            return CheckpointError(f"{p}: a file of a checkpoint; give its directory {p.parent}")
+        return CheckpointError(f"{p}: a file, not a checkpoint directory (with {CONFIG_FILE})")
+    pickles = _pickles(p)
+    if pickles:
+        return CheckpointError(f"{p}: not a lopr_models checkpoint (no {CONFIG_FILE}; it holds {', '.join(pickles)}); "
+                               f"{never}")
+    if (p / SAFETENSORS_FILE).is_file():
+        return CheckpointNotFound(f"{p / CONFIG_FILE}: missing, so {p} is an incomplete checkpoint (its writer was "
+                                  "stopped before the end) or not a lopr_models one")
+    return CheckpointNotFound(f"{p} is neither a checkpoint (no {CONFIG_FILE}) nor a run directory with checkpoints")
+
+
+def _latest_in_run(p: Path) -> Path | None:
     latest = p / "checkpoints" / "latest"
     if latest.is_file():
         d = p / "checkpoints" / latest.read_text().strip()
         if is_checkpoint(d):
             return d
     found = _run_checkpoints(p)
-    if found:
-        return found[-1][1]
+    return found[-1][1] if found else None
+
+
+def resolve_checkpoint(path: str | os.PathLike) -> Path:
+    """A checkpoint directory as it is, or a run directory's latest complete checkpoint (the one
+    ``checkpoints/latest`` names, else the newest ``checkpoints/step_*``). ``FileNotFoundError`` when
+    ``path`` does not exist; :class:`CheckpointError` naming what is there otherwise."""
+    p = Path(path)
+    if is_checkpoint(p):
+        return p
     if not p.exists():
         raise FileNotFoundError(f"{p} does not exist")
-    raise FileNotFoundError(f"{p} is neither a checkpoint (no {CONFIG_FILE}) nor a run directory with checkpoints")
+    found = _latest_in_run(p) if p.is_dir() else None
+    if found is None:
+        raise _not_a_checkpoint(p)
+    return found
 
 
 def read_checkpoint_config(path: str | os.PathLike) -> dict:
     """The parsed ``config.json`` of a checkpoint (or of a run directory's latest one), after checking
-    its format."""
+    its format and fields."""
     from .jsonfile import read_json
 
     f = resolve_checkpoint(path) / CONFIG_FILE
@@ -214,21 +279,94 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict:
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise CheckpointError(f"{f} has format version {version!r}; this lopr_models reads up to "
                               f"{FORMAT_VERSION} (upgrade lopr_models)")
+    for key, ok, what in (("model", isinstance(meta.get("model"), str), "a model name"),
+                          ("config", isinstance(meta.get("config", {}), dict), "an object"),
+                          ("weights", isinstance(meta.get("weights", SAFETENSORS_FILE), str), "a file name"),
+                          ("ema", isinstance(meta.get("ema"), (str, type(None))), "a file name or null")):
+        if not ok:
+            raise CheckpointError(f"{f}: {key} must be {what}, got {meta.get(key)!r:.60}")
     return meta
 
 
-def _load_weights(model, root: Path, fname: str) -> None:
+def checkpoint_model_config(path: str | os.PathLike) -> tuple[ModelEntry, Any]:
+    """The registry entry and the config (checked) that ``config.json`` of a checkpoint names."""
+    f = resolve_checkpoint(path) / CONFIG_FILE
+    meta = read_checkpoint_config(f.parent)
+    try:
+        entry = get_model_entry(meta["model"])
+    except UnknownModelError as e:
+        raise CheckpointModelUnknown(f"{f}: {e}") from None
+    try:
+        return entry, config_from_dict(entry.config_cls, meta.get("config", {}), source=str(f), path="config")
+    except ConfigError as e:
+        raise CheckpointConfigInvalid(str(e), e.source, e.path, e.problem) from None
+
+
+def _first(e: Exception) -> str:
+    """The first sentence of an error message of a library (one line, at most 120 characters)."""
+    text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    return text.split(". ")[0][:120]
+
+
+def _torch_load(f: Path, device: Any = "cpu") -> Any:
+    """``torch.load(f, weights_only=True)``; a refused or damaged file raises CheckpointError naming it."""
     import torch
 
+    try:
+        return torch.load(f, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as e:
+        why = str(e).split("WeightsUnpickler error:")[-1].strip().split(". ")[0].split("\n")[0]
+        raise CheckpointUnsafe(f"{f}: not a file lopr_models wrote (torch.load(weights_only=True) refuses it: "
+                               f"{why}); it is never unpickled otherwise") from None
+    except OSError:
+        raise                                 # permissions and the like name the file themselves
+    except Exception as e:
+        if isinstance(e, RuntimeError) and "device" in str(e).lower():
+            raise                             # map_location to a device this machine lacks: not damage
+        raise CheckpointError(f"{f}: truncated or not a torch.save file ({_first(e)})") from None
+
+
+def _mismatch(f: Path, name: str, own: dict, theirs: dict) -> CheckpointWeightsMismatch | None:
+    missing = [k for k in own if k not in theirs]
+    unexpected = [k for k in theirs if k not in own]
+    shapes = [k for k in own if k in theirs and tuple(own[k]) != tuple(theirs[k])]
+    if not (missing or unexpected or shapes):
+        return None
+    parts = [f"{len(missing)} missing keys e.g. {missing[0]}" if missing else "",
+             f"{len(unexpected)} unexpected e.g. {unexpected[0]}" if unexpected else "",
+             f"{len(shapes)} of another shape e.g. {shapes[0]} {tuple(theirs[shapes[0]])} in the file, "
+             f"{tuple(own[shapes[0]])} in the model" if shapes else ""]
+    return CheckpointWeightsMismatch(f"{f}: weights do not fit {name} ({', '.join(x for x in parts if x)})")
+
+
+def _load_weights(model, root: Path, fname: str, name: str) -> None:
     f = root / fname
     if not f.is_file():
-        raise CheckpointError(f"{f} is missing (named by {root / CONFIG_FILE})")
+        raise CheckpointNotFound(f"{f}: missing (named by {root / CONFIG_FILE})")
+    own = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     if fname == LEGACY_TORCH_WEIGHTS_FILE:
-        model.load_state_dict(torch.load(f, map_location="cpu", weights_only=True), strict=True)
+        sd = _torch_load(f)
+        if not isinstance(sd, dict) or not all(hasattr(v, "shape") for v in sd.values()):
+            raise CheckpointError(f"{f}: not a state dict of tensors")
+        bad = _mismatch(f, name, own, {k: tuple(v.shape) for k, v in sd.items()})
+        if bad is not None:
+            raise bad
+        model.load_state_dict(sd, strict=True)
         return
+    from safetensors import safe_open
     from safetensors.torch import load_model as load_safetensors
 
-    load_safetensors(model, str(f), strict=True)
+    try:
+        with safe_open(str(f), "pt") as fh:
+            theirs = {k: tuple(fh.get_slice(k).get_shape()) for k in fh.keys()}
+    except Exception as e:
+        raise CheckpointError(f"{f}: truncated or not a safetensors file ({_first(e)})") from None
+    if all(own[k] == theirs[k] for k in own if k in theirs):
+        missing, unexpected = load_safetensors(model, str(f), strict=False)   # tied tensors are stored once
+        if not missing and not unexpected:
+            return
+        theirs = {**{k: own[k] for k in own if k not in missing}, **{k: theirs[k] for k in unexpected}}
+    raise _mismatch(f, name, own, theirs)
 
 
 def load_checkpoint(path: str | os.PathLike, device: Any = "cpu", weights: str = "auto"):
@@ -237,14 +375,14 @@ def load_checkpoint(path: str | os.PathLike, device: Any = "cpu", weights: str =
 
     ``weights``: ``auto`` (the EMA weights when the checkpoint has them, else the raw ones), ``ema``
     (an error without them) or ``raw``. Returns the model on ``device`` in eval mode, with
-    ``model.checkpoint_path`` and ``model.weights_used`` (``"ema"`` / ``"raw"``) set.
+    ``model.checkpoint_path`` and ``model.weights_used`` (``"ema"`` / ``"raw"``) set. Raises
+    :class:`CheckpointError` (module docstring) or ``FileNotFoundError``.
     """
     if weights not in WEIGHTS_CHOICES:
         raise ValueError(f"weights must be one of {WEIGHTS_CHOICES}, got {weights!r}")
     root = resolve_checkpoint(path)
     meta = read_checkpoint_config(root)
-    entry = get_model_entry(meta["model"])
-    config = config_from_dict(entry.config_cls, meta.get("config", {}))
+    entry, config = checkpoint_model_config(root)
     model = entry.model_cls(config)
     if getattr(model, "config", None) is not config:
         model.config = config
@@ -253,7 +391,7 @@ def load_checkpoint(path: str | os.PathLike, device: Any = "cpu", weights: str =
     if weights == "ema" and not ema:
         raise CheckpointError(f"{root} has no EMA weights (train with train.ema_decay > 0)")
     use_ema = bool(ema) and weights in ("auto", "ema")
-    _load_weights(model, root, ema if use_ema else meta.get("weights", SAFETENSORS_FILE))
+    _load_weights(model, root, ema if use_ema else meta.get("weights", SAFETENSORS_FILE), entry.name)
     model.checkpoint_path = str(root)
     model.weights_used = "ema" if use_ema else "raw"
     return model.to(device).eval()
@@ -261,13 +399,15 @@ def load_checkpoint(path: str | os.PathLike, device: Any = "cpu", weights: str =
 
 def load_training_state(path: str | os.PathLike, device: Any = "cpu") -> dict | None:
     """The training state saved with a checkpoint (``torch.load(..., weights_only=True)``, tensors
-    mapped to ``device``), or None when the checkpoint has none."""
-    import torch
-
+    mapped to ``device``), or None when the checkpoint has none. :class:`CheckpointError` naming the
+    file when it is damaged, refused (:class:`CheckpointUnsafe`) or not a dict."""
     f = resolve_checkpoint(path) / TRAINING_STATE_FILE
     if not f.is_file():
         return None
-    return torch.load(f, map_location=device, weights_only=True)
+    state = _torch_load(f, device)
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{f}: a training state is a dict, got {type(state).__name__}")
+    return state
 
 
 def describe_model(spec: str | os.PathLike) -> tuple[str, str]:

@@ -13,19 +13,20 @@
 This module is a leaf: it never imports the model zoo. The built-in families register themselves
 when :mod:`lopr_models.models` is imported, which :func:`lopr_models.create_model` /
 :func:`lopr_models.list_models` (re-exported from there) and :mod:`lopr_models.checkpoint` always do.
-It also holds the config <-> JSON conversion that checkpoints and config files share.
+It re-exports the config <-> JSON conversion that checkpoints and config files share
+(:mod:`lopr_models.jsonfile`: checked, raising :class:`ConfigError`).
 """
 from __future__ import annotations
 
 import dataclasses
 import fnmatch
-import types
-import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-__all__ = ["ModelEntry", "UnknownModelError", "register_model", "unregister_model", "list_models",
-           "get_model_entry", "create_model", "config_to_dict", "config_from_dict"]
+from .jsonfile import ConfigError, check_config, config_from_dict, config_to_dict
+
+__all__ = ["ModelEntry", "UnknownModelError", "ConfigError", "register_model", "unregister_model", "list_models",
+           "get_model_entry", "create_model", "config_to_dict", "config_from_dict", "check_config"]
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,7 @@ def create_model(name: str, /, *, config: Any = None, device: Any = "cpu", **ove
 
 
 # --------------------------------------------------------------------------------------------------
-# Config <-> JSON
+# Names
 # --------------------------------------------------------------------------------------------------
 
 def _snake(name: str) -> str:
@@ -177,66 +178,3 @@ def _snake(name: str) -> str:
 
 def _qualname(obj: Any) -> str:
     return f"{obj.__module__}.{obj.__qualname__}"
-
-
-def _to_json(value: Any, where: str) -> Any:
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _to_json(getattr(value, f.name), f"{where}.{f.name}") for f in dataclasses.fields(value)}
-    if isinstance(value, (tuple, list)):
-        return [_to_json(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, Mapping):
-        if not all(isinstance(k, str) for k in value):
-            raise TypeError(f"config value {where}: mapping keys must be strings")
-        return {k: _to_json(v, f"{where}.{k}") for k, v in value.items()}
-    raise TypeError(f"config value {where} of type {type(value).__name__} cannot be stored in JSON; "
-                    "use None, bool, int, float, str, tuples, string-keyed dicts or nested frozen dataclasses")
-
-
-def config_to_dict(config: Any) -> dict:
-    """JSON-ready dict of a config dataclass (nested dataclasses become dicts, tuples lists)."""
-    return _to_json(config, type(config).__name__)
-
-
-def _from_json(tp: Any, value: Any) -> Any:
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp) and isinstance(value, dict):
-        return config_from_dict(tp, value)
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin is typing.Union or origin is types.UnionType:
-        for a in args:
-            if a is type(None):
-                continue
-            if isinstance(value, dict) and isinstance(a, type) and dataclasses.is_dataclass(a):
-                return config_from_dict(a, value)
-            if isinstance(value, list) and typing.get_origin(a) in (tuple, list):
-                return _from_json(a, value)
-        return tuple(value) if isinstance(value, list) else value
-    if isinstance(value, list):
-        if origin is list:
-            sub = args[0] if args else Any
-            return [_from_json(sub, v) for v in value]
-        if origin is tuple and args:
-            if len(args) == 2 and args[1] is Ellipsis:
-                return tuple(_from_json(args[0], v) for v in value)
-            if len(args) == len(value):
-                return tuple(_from_json(a, v) for a, v in zip(args, value))
-        return tuple(_from_json(Any, v) for v in value)  # frozen configs: tuples by default
-    if isinstance(value, dict) and origin is dict and len(args) == 2:
-        return {k: _from_json(args[1], v) for k, v in value.items()}
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    return value
-
-
-def config_from_dict(config_cls: type, data: Mapping[str, Any]) -> Any:
-    """Rebuild a config dataclass from :func:`config_to_dict` output. Fields missing from ``data``
-    take their defaults (configs may grow); unknown fields raise ``TypeError``."""
-    _check_fields(config_cls, data, f"config {config_cls.__name__}")
-    try:
-        hints = typing.get_type_hints(config_cls)
-    except Exception:  # annotations naming local classes cannot always be resolved
-        hints = {}
-    values = {k: _from_json(hints.get(k, Any), v) for k, v in data.items()}
-    return config_cls(**values)

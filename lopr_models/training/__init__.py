@@ -6,13 +6,13 @@
 Distributed: ``torchrun --standalone --nproc_per_node=N -m lopr_models.cli train vaegan ...``
 (:mod:`lopr_models.training.distributed`).
 """
-from .config import ConfigMismatch, EngineConfig
+from .config import ConfigError, ConfigMismatch, EngineConfig
 from .device import resolve_device
 from .engine import OptimizerSpec, Phase, Trainer, TrainResult, TrainTask
 from .lopr import LOPRTask, LOPRTrainConfig, load_lopr_config, train_lopr
-from .run_dir import RunDir
+from .run_dir import RunDir, RunDirLock, RunDirLocked
 from .vaegan import VAEGANTask, VAEGANTrainConfig, load_vaegan_config, train_vaegan
 
-__all__ = ["ConfigMismatch", "EngineConfig", "resolve_device", "OptimizerSpec", "Phase", "Trainer", "TrainResult",
-           "TrainTask", "LOPRTask", "LOPRTrainConfig", "load_lopr_config", "train_lopr", "RunDir", "VAEGANTask",
-           "VAEGANTrainConfig", "load_vaegan_config", "train_vaegan"]
+__all__ = ["ConfigError", "ConfigMismatch", "EngineConfig", "resolve_device", "OptimizerSpec", "Phase", "Trainer",
+           "TrainResult", "TrainTask", "LOPRTask", "LOPRTrainConfig", "load_lopr_config", "train_lopr", "RunDir",
+           "RunDirLock", "RunDirLocked", "VAEGANTask", "VAEGANTrainConfig", "load_vaegan_config", "train_vaegan"]

@@ -1,5 +1,11 @@
 """The training settings every family shares (:class:`EngineConfig`, the ``"train"`` section of a config
-file, extended by each family) and the config-file helpers the families use."""
+file, extended by each family) and the config-file helpers the families use.
+
+Every failure to read a config raises :class:`ConfigError` (a ValueError) with a one-line message that
+starts with where the value came from and names the key: ``F.json: not JSON (line 3, column 9: ...)``,
+``F.json: unknown key 'model.hiden' (did you mean 'hidden'?); keys of model are ...``,
+``F.json: train.lr must be float, got str 'abc'``, ``F.json: train.batch_size = 0: ... batch_size >= 1 ...``;
+a ``--set KEY=VALUE`` override is named ``--set KEY`` instead of the file."""
 from __future__ import annotations
 
 import os
@@ -7,8 +13,11 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["EngineConfig", "ConfigMismatch", "LR_SCHEDULES", "AMP_DTYPES", "RESUME_MUTABLE", "read_config_file",
-           "strip_comments", "config_diff"]
+from ..jsonfile import ConfigError, check_config, config_from_dict
+
+__all__ = ["EngineConfig", "ConfigMismatch", "ConfigError", "LR_SCHEDULES", "AMP_DTYPES", "RESUME_MUTABLE",
+           "read_config_file", "strip_comments", "config_diff", "section", "check_overrides", "train_config",
+           "apply_overrides", "state_config"]
 
 LR_SCHEDULES = ("constant", "cosine")
 AMP_DTYPES = ("auto", "bfloat16", "float16")
@@ -91,20 +100,70 @@ def strip_comments(d: Mapping | None) -> dict:
 
 def read_config_file(path: str | os.PathLike | None, sections: tuple[str, ...]) -> dict:
     """A JSON config file as a dict of its ``sections`` (comments dropped); ``None`` gives ``{}``.
-    Errors name the file: JSON syntax (line and column), not an object, unknown sections."""
+    :class:`ConfigError` naming the file: JSON syntax (line and column), not an object, unknown sections;
+    ``FileNotFoundError`` when it does not exist."""
     if path is None:
         return {}
+    import difflib
+
     from ..jsonfile import read_json
 
     p = Path(path)
-    data = read_json(p, "config file")
+    data = read_json(p, "config file", ConfigError)
     if not isinstance(data, dict):
-        raise ValueError(f"{p}: a config file is a JSON object")
+        raise ConfigError(f"{p}: a config file is a JSON object, got {type(data).__name__}", str(p))
     data = strip_comments(data)
-    unknown = set(data) - set(sections)
+    unknown = [k for k in data if k not in sections]
     if unknown:
-        raise ValueError(f"{p}: unknown section(s) {sorted(unknown)}; sections are {', '.join(sections)}")
+        said = ", ".join(f"'{k}'" + (f" (did you mean '{m[0]}'?)" if (m := difflib.get_close_matches(k, sections, 1))
+                                     else "") for k in unknown)
+        raise ConfigError(f"{p}: unknown section{'s' if len(unknown) > 1 else ''} {said}; sections are "
+                          f"{', '.join(sections)}", str(p))
     return data
+
+
+def section(data: Mapping, key: str, source: str, path: str | None = None) -> dict:
+    """The object ``data[key]`` without its comments (``{}`` when absent); ConfigError when it is not an object."""
+    value = data.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{source}: {path or key} must be an object, got {type(value).__name__} {value!r:.60}",
+                          source)
+    return strip_comments(value)
+
+
+def _origins(overrides: Mapping, named: Mapping[str, str] | None) -> dict[str, str]:
+    return {k: (named or {}).get(k, f"--set {k}") for k in overrides}
+
+
+def check_overrides(config_cls: type, overrides: Mapping[str, Any], named: Mapping[str, str] | None = None) -> dict:
+    """``--set`` values checked one by one against the train fields (unknown key, type), each error naming
+    ``--set KEY`` (or ``named[KEY]``, e.g. ``--steps``); the converted values."""
+    out: dict[str, Any] = {}
+    for k, v in overrides.items():
+        out.update(check_config(config_cls, {k: v}, source=_origins({k: v}, named)[k], path="train"))
+    return out
+
+
+def train_config(config_cls: type, file_values: Mapping, overrides: Mapping, source: str,
+                 named: Mapping[str, str] | None = None):
+    """The train config of a file's ``"train"`` section plus the overrides (which win), checked: errors name
+    the file, or ``--set KEY`` for a key that came from the overrides."""
+    overrides = check_overrides(config_cls, overrides, named)
+    return config_from_dict(config_cls, {**file_values, **overrides}, source=source, path="train", comments=True,
+                            origins=_origins(overrides, named))
+
+
+def apply_overrides(config: Any, overrides: Mapping[str, Any], named: Mapping[str, str] | None = None):
+    """``dataclasses.replace(config, **overrides)``, checked; a refused value names its ``--set KEY``."""
+    if not overrides:
+        return config
+    overrides = check_overrides(type(config), overrides, named)
+    values = {f.name: getattr(config, f.name) for f in fields(config) if f.init}
+    origins = _origins(overrides, named)
+    return config_from_dict(type(config), {**values, **overrides}, source=", ".join(origins.values()), path="train",
+                            origins=origins, fixed=[k for k in values if k not in overrides])
 
 
 def config_diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
@@ -130,3 +189,21 @@ def resume_diff(saved: Any, given: Any) -> list[str]:
     a = {k: v for k, v in config_to_dict(saved).items() if k not in RESUME_MUTABLE}
     b = {k: v for k, v in config_to_dict(given).items() if k not in RESUME_MUTABLE}
     return config_diff(a, b, "train.")
+
+
+def state_config(config_cls: type, state: Mapping, key: str, ckpt: str | os.PathLike):
+    """The config saved under the dotted ``key`` of a training state, checked: a
+    :class:`~lopr_models.checkpoint.CheckpointError` naming ``training_state.pt`` when it is absent or
+    does not fit ``config_cls`` (a hand-edited or foreign state)."""
+    from ..checkpoint import TRAINING_STATE_FILE, CheckpointConfigInvalid, CheckpointError
+
+    src = str(Path(ckpt) / TRAINING_STATE_FILE)
+    value: Any = state
+    for part in key.split("."):
+        value = value.get(part) if isinstance(value, Mapping) else None
+    if not isinstance(value, Mapping):
+        raise CheckpointError(f"{src}: damaged training state ({key} is {type(value).__name__}, not a config)")
+    try:
+        return config_from_dict(config_cls, value, source=src, path=key)
+    except ConfigError as e:
+        raise CheckpointConfigInvalid(str(e), e.source, e.path, e.problem) from None

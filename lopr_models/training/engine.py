@@ -18,7 +18,11 @@ phase), names its optimisers and draws its pictures. :class:`Trainer` owns every
   ``torch.compile``;
 * bookkeeping: ``log.csv``, TensorBoard, ``rich`` progress, image grids, checkpoints every
   ``checkpoint_every`` steps with the whole training state, exact resume (bit-identical on CPU),
-  a stop on non-finite losses that names the last good checkpoint.
+  a stop on non-finite losses that names the last good checkpoint;
+* one writer per run directory: :meth:`Trainer.lock` (rank 0 holds :class:`RunDirLock` until
+  :meth:`Trainer.close`), and nothing is written before :meth:`Trainer.begin_writing`: a family
+  reads and checks every input first (configs, checkpoints, data), so a run that fails on one
+  leaves its run directory as it was (the notes made meanwhile are held, then written).
 
 Losses are read back from the device only every ``log_every`` steps (and before each checkpoint),
 so a GPU is not synchronised every step.
@@ -43,11 +47,12 @@ from .config import EngineConfig
 from .distributed import DistContext, all_reduce_gradients, init_distributed
 from .logs import RunLog, TensorBoardLogger
 from .rng import capture_rng_state, restore_rng_state
-from .run_dir import RunDir
+from .run_dir import RunDir, RunDirLock, RunDirLocked
 
 __all__ = ["Phase", "OptimizerSpec", "TrainTask", "Trainer", "TrainResult", "STATE_VERSION"]
 
 STATE_VERSION = 2
+_STATE_KEYS = ("step", "optimizers", "schedulers", "scalers", "rng", "data", "train_config", "task")
 
 
 class Phase(NamedTuple):
@@ -240,42 +245,90 @@ class Trainer:
         self.device = self.dist.device
         self.progress = progress and self.dist.is_main
         self._log = log
+        self._lock: RunDirLock | None = None       #: rank 0's
+        self._locked = False
+        self._held: list[tuple[float, str]] | None = [] if run is not None else None  #: notes not yet written
 
     # ------------------------------------------------------------------------------ housekeeping
     def note(self, msg: str) -> None:
+        """Tell the user (``log`` or stderr) and ``events.log`` (held until :meth:`begin_writing`)."""
         if not self.dist.is_main:
             return
-        if self.run is not None:
+        if self._held is not None:
+            self._held.append((time.time(), msg))
+        elif self.run is not None:
             self.run.note(msg)
         if self._log is not None:
             self._log(msg)
         elif self.progress:
             print(msg, file=sys.stderr, flush=True)
 
-    def prepare(self, resume: bool) -> Path | None:
-        """Rank 0 wipes the run directory (``resume=False``) or finds its latest checkpoint; every rank
-        gets that checkpoint (or None)."""
-        ckpt = None
+    def lock(self) -> "Trainer":
+        """Rank 0 takes the run directory's writer lock (creating the directory), held until :meth:`close`;
+        :class:`RunDirLocked` on every rank when another training run holds it."""
+        if self.run is None or self._locked:
+            return self
+        why = None
         if self.dist.is_main:
-            if resume:
-                ckpt = self.run.latest_checkpoint()
-            elif self.run.has_state():
-                self.note(f"--no-resume: clearing the previous run in {self.run.path}")
-                self.run.reset()
-            self.run.create()
+            try:
+                self._lock = RunDirLock(self.run.path).__enter__()
+            except Exception as e:
+                why = e
+        msg = self.dist.broadcast_object(None if why is None else str(why))
+        if why is not None:
+            raise why
+        if msg is not None:
+            raise RunDirLocked(msg)
+        self._locked = True
+        return self
+
+    def prepare(self, resume: bool) -> Path | None:
+        """The run directory's latest checkpoint when resuming (rank 0 looks; every rank gets it), else
+        None. Reads only: ``resume=False`` wipes the directory later, in :meth:`begin_writing`."""
+        self.lock()
+        ckpt = self.run.latest_checkpoint() if self.dist.is_main and resume else None
         ckpt = self.dist.broadcast_object(str(ckpt) if ckpt is not None else None)
         return Path(ckpt) if ckpt is not None else None
 
+    def begin_writing(self, resume: bool) -> None:
+        """The first write of the session, once every input is checked: rank 0 wipes the run directory
+        (``resume=False``), creates it and writes the notes held so far."""
+        if self._held is None:
+            return
+        self.lock()
+        held, self._held = self._held, None
+        if not self.dist.is_main:
+            return
+        if resume:
+            self.run.read_run_info()        # a damaged run.json fails before anything is written
+        elif self.run.has_state():
+            self.run.reset()
+            held.insert(0, (time.time(), f"--no-resume: cleared the previous run in {self.run.path}"))
+        self.run.create()
+        for when, msg in held:
+            self.run.note(msg, when)
+
     def load_state(self, ckpt: Path | None, kind: str) -> dict | None:
-        """The training state of ``ckpt`` after checking it belongs to a ``kind`` run of this engine."""
+        """The training state of ``ckpt`` after checking it belongs to a ``kind`` run of this engine;
+        :class:`~lopr_models.checkpoint.CheckpointError` naming the file otherwise."""
         if ckpt is None:
             return None
+        from ..checkpoint import TRAINING_STATE_FILE, CheckpointError
+
+        f = ckpt / TRAINING_STATE_FILE
         state = load_training_state(ckpt, device="cpu")
-        if state is None or state.get("kind") != kind:
-            raise ValueError(f"{ckpt} has no {kind} training state; cannot resume (use --no-resume or another --out)")
+        if state is None:
+            raise CheckpointError(f"{f}: missing, so {ckpt} cannot be resumed (use --no-resume or another --out)")
+        if state.get("kind") != kind:
+            raise CheckpointError(f"{f}: the state of a {state.get('kind')!r} run, not {kind}; cannot resume "
+                                  "(use --no-resume or another --out)")
         if int(state.get("version", 1)) < STATE_VERSION:
-            raise ValueError(f"{ckpt} was written by an older trainer (training state version "
-                             f"{state.get('version', 1)}); resume is not possible: use --no-resume or another --out")
+            raise CheckpointError(f"{f}: written by an older trainer (training state version "
+                                  f"{state.get('version', 1)}); resume is not possible: use --no-resume or "
+                                  "another --out")
+        missing = [k for k in _STATE_KEYS if k not in state]
+        if missing or not isinstance(state["data"], dict) or "sampler" not in state["data"]:
+            raise CheckpointError(f"{f}: damaged training state (no {', '.join(missing) or 'data.sampler'})")
         return state
 
     # ------------------------------------------------------------------------------------- setup
@@ -440,6 +493,7 @@ class Trainer:
         """Train ``task`` from ``state`` (a resumed training state, or None) to ``task.config.steps``."""
         if self.run is None:
             raise ValueError("Trainer.fit needs a run directory")
+        self.begin_writing(resume=True)         # a no-op after the family's own call
         self.attach(task, state)
         cfg, step, total = self.cfg, self.step, self.cfg.steps
         sampler = StepBatchSampler(len(task), task.epoch_order, cfg.batch_size, rank=self.dist.rank,
@@ -507,4 +561,9 @@ class Trainer:
         tb.image("train/images", step, image_grid(frames, labels))
 
     def close(self) -> None:
+        """End the session: release the run directory's lock and the process group."""
+        if self._lock is not None:
+            self._lock.__exit__(None, None, None)
+            self._lock = None
+        self._locked = False
         self.dist.close()

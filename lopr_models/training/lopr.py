@@ -31,14 +31,15 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..checkpoint import load_checkpoint, read_checkpoint_config
+from ..checkpoint import checkpoint_model_config, load_checkpoint
 from ..objectives.lopr import KLSchedule, LOPRLossConfig, decoded_bce, lopr_loss, pick_decoded_frames
-from ..registry import config_from_dict, config_to_dict
-from .config import RESUME_MUTABLE, ConfigMismatch, EngineConfig, config_diff, read_config_file, resume_diff, \
-    strip_comments
+from ..registry import ConfigError, check_config, config_from_dict, config_to_dict
+from .config import (RESUME_MUTABLE, ConfigMismatch, EngineConfig, apply_overrides, config_diff, read_config_file,
+                     resume_diff, section, state_config)
+from .config import train_config as build_train_config
 from .engine import OptimizerSpec, Phase, Trainer, TrainTask
 from .rng import seed_everything
-from .vaegan import _rank_seed, _write_run_info
+from .vaegan import _checkpoint_config, _overrides, _rank_seed, _write_run_info
 
 __all__ = ["LOPRTrainConfig", "load_lopr_config", "LOPRTask", "train_lopr", "check_latents_match"]
 
@@ -81,27 +82,38 @@ class LOPRTrainConfig(EngineConfig):
             raise ValueError("sample_latents needs stored latents (augment 'none' or 'reverse')")
 
 
-def load_lopr_config(path: str | os.PathLike | None = None, **train_overrides: Any
+def load_lopr_config(path: str | os.PathLike | None = None, *, vaegan=None, **train_overrides: Any
                      ) -> tuple[dict, LOPRLossConfig, LOPRTrainConfig]:
     """Read a LOPR config file (module docstring); ``None`` gives the defaults (paper size).
 
     Returns ``(model_fields, LOPRLossConfig, LOPRTrainConfig)``; ``model_fields`` is a dict of
-    :class:`~lopr_models.models.lopr.LOPRConfig` fields (validated), completed later with the VAE-GAN's config.
+    :class:`~lopr_models.models.lopr.LOPRConfig` fields, checked with ``vaegan`` (a VAEGANConfig;
+    default: the registry's) and completed later with the VAE-GAN's config. ``train_overrides`` replace
+    train fields (named ``--set KEY`` in errors). Raises :class:`~lopr_models.training.config.ConfigError`
+    naming the file and the key (``FileNotFoundError`` when the file does not exist).
     """
     from ..models.lopr import LOPRConfig
 
+    src = str(path) if path is not None else "the default config"
     data = read_config_file(path, ("model", "loss", "train"))
-    model = strip_comments(data.get("model"))
+    model = section(data, "model", src)
     if "vaegan" in model:
-        raise ValueError(f"{path}: model.vaegan is not set in a config file: it comes from --vaegan")
-    names = {f.name for f in dataclasses.fields(LOPRConfig)} - {"vaegan"}
-    bad = sorted(set(model) - names)
-    if bad:
-        raise ValueError(f"{path}: unknown model field(s) {bad}; fields are {sorted(names)}")
-    LOPRConfig(**model)          # validate now (with the default VAE-GAN config)
-    loss = config_from_dict(LOPRLossConfig, strip_comments(data.get("loss")))
-    train = config_from_dict(LOPRTrainConfig, {**strip_comments(data.get("train")), **train_overrides})
-    return model, loss, train
+        raise ConfigError(f"{src}: model.vaegan is not set in a config file: it comes from --vaegan", src)
+    fields = check_config(LOPRConfig, model, source=src, path="model", comments=True)
+    lopr_config(fields, vaegan, src)
+    loss = config_from_dict(LOPRLossConfig, section(data, "loss", src), source=src, path="loss", comments=True)
+    train = build_train_config(LOPRTrainConfig, section(data, "train", src), train_overrides, src)
+    return fields, loss, train
+
+
+def lopr_config(fields: Mapping[str, Any], vaegan, source: str):
+    """``LOPRConfig(**fields, vaegan=vaegan)`` (``vaegan`` None: the default), a refused value named
+    with its key and ``source``."""
+    from ..models.lopr import LOPRConfig
+
+    extra = {"vaegan": vaegan} if vaegan is not None else {}
+    return config_from_dict(LOPRConfig, {**fields, **extra}, source=source, path="model", nested=False,
+                            fixed=("vaegan",))
 
 
 def _model_fields(cfg) -> dict:
@@ -235,13 +247,12 @@ class LOPRTask(TrainTask):
 
 def _init_from(model, m_cfg, source: str) -> None:
     """Copy every weight and buffer of the LOPR checkpoint ``source`` into ``model`` (same config)."""
-    from ..models import get_model_entry
     from ..models.lopr import LOPR
 
-    meta = read_checkpoint_config(source)
-    if not issubclass(get_model_entry(meta.get("model")).model_cls, LOPR):
-        raise ValueError(f"train.init_weights: {source} is a {meta.get('model')!r} checkpoint, not LOPR")
-    diffs = config_diff(meta["config"], config_to_dict(m_cfg), "model.")
+    entry, cfg = checkpoint_model_config(source)
+    if not issubclass(entry.model_cls, LOPR):
+        raise ValueError(f"train.init_weights: {source} is a {entry.name!r} checkpoint, not LOPR")
+    diffs = config_diff(config_to_dict(cfg), config_to_dict(m_cfg), "model.")
     if diffs:
         raise ValueError(f"train.init_weights: {source} has another model configuration: " + "; ".join(diffs))
     model.load_state_dict(load_checkpoint(source, device="cpu", weights="raw").state_dict(), strict=True)
@@ -263,21 +274,34 @@ def _load_vaegan(spec):
     return load_vaegan(spec, device="cpu")
 
 
-def _resolve_configs(trainer: Trainer, ckpt, state, config, model_config, loss_config, train_config):
-    from ..models.lopr import LOPRConfig
-
+def _given_configs(config, model_config, loss_config, train_config, overrides: dict, named: dict, vaegan_cfg):
+    """``(model_fields, loss, train)`` the caller gives (file / objects), or None; every config and
+    ``--set`` error is raised here, before the run directory is touched."""
     given = None
     if config is not None or model_config is not None or loss_config is not None or train_config is not None:
-        m_f, l_c, t_c = load_lopr_config(config)
-        given = ({**m_f, **dict(model_config or {})}, loss_config or l_c, train_config or t_c)
+        m_f, l_c, t_c = load_lopr_config(config, vaegan=vaegan_cfg)
+        from ..models.lopr import LOPRConfig
+
+        extra = check_config(LOPRConfig, dict(model_config or {}), source="model_config", path="model")
+        if extra:
+            m_f = {**m_f, **extra}
+            lopr_config(m_f, vaegan_cfg, str(config or "model_config"))
+        given = (m_f, loss_config or l_c, train_config or t_c)
+    apply_overrides(given[2] if given is not None else load_lopr_config(None)[2], overrides, named)
+    return given
+
+
+def _resolve_configs(trainer: Trainer, ckpt, state, given, source: str):
+    from ..models.lopr import LOPRConfig
+
     if state is None:
         return given if given is not None else load_lopr_config(None)
-    m_cfg = config_from_dict(LOPRConfig, read_checkpoint_config(ckpt)["config"])
-    l_cfg = config_from_dict(LOPRLossConfig, state["task"]["loss_config"])
-    t_cfg = config_from_dict(LOPRTrainConfig, state["train_config"])
+    m_cfg = _checkpoint_config(ckpt, LOPRConfig)
+    l_cfg = state_config(LOPRLossConfig, state, "task.loss_config", ckpt)
+    t_cfg = state_config(LOPRTrainConfig, state, "train_config", ckpt)
     if given is not None:
         g_m, g_l, g_t = given
-        diffs = config_diff(_model_fields(m_cfg), _model_fields(LOPRConfig(**g_m, vaegan=m_cfg.vaegan)), "model.")
+        diffs = config_diff(_model_fields(m_cfg), _model_fields(lopr_config(g_m, m_cfg.vaegan, source)), "model.")
         diffs += config_diff(config_to_dict(l_cfg), config_to_dict(g_l), "loss.") + resume_diff(t_cfg, g_t)
         if diffs:
             raise ConfigMismatch(f"{trainer.run.path} was trained with another configuration; to resume, give the "
@@ -314,12 +338,10 @@ def _fresh_model(trainer: Trainer, m_cfg, t_cfg, vaegan_model, ds, lat_path):
     return model.to(trainer.device).train()
 
 
-def _complete_config(trainer: Trainer, fields: dict, vaegan_model, where: str):
+def _complete_config(trainer: Trainer, fields: dict, vaegan_model, where: str, source: str):
     """The LOPRConfig of a fresh run: the config's fields plus the VAE-GAN's (with a warning when the
     residual head is rank-limited)."""
-    from ..models.lopr import LOPRConfig
-
-    m_cfg = LOPRConfig(**fields, vaegan=vaegan_model.config)
+    m_cfg = lopr_config(fields, vaegan_model.config, source)
     name = "lopr" if m_cfg.stochastic else "lopr_deterministic"
     trainer.note(f"VAE-GAN {where} (latent {m_cfg.latent_shape}) embedded in the {name} model")
     if m_cfg.d_model < m_cfg.token_dim:
@@ -378,41 +400,31 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
     try:
         store = str(Path(data).resolve())
         lat_path = str(Path(latents).resolve()) if latents is not None else None
-        ckpt = trainer.prepare(resume)
-        state = trainer.load_state(ckpt, "lopr")
-        vaegan_model = None
-        if state is None:
+        overrides, named = _overrides(train_overrides, steps)
+        vaegan_model = where = None
+        if not resume or trainer.run.latest_checkpoint() is None:     # a fresh run, most likely: check --vaegan now
             if vaegan is None:
                 raise ValueError("a fresh LOPR run needs the VAE-GAN checkpoint (--vaegan)")
             vaegan_model, where = _load_vaegan(vaegan)
-        m_cfg, l_cfg, t_cfg = _resolve_configs(trainer, ckpt, state, config, model_config, loss_config, train_config)
+        source = str(config if config is not None else "model_config" if model_config else "the default config")
+        given = _given_configs(config, model_config, loss_config, train_config, overrides, named,
+                               vaegan_model.config if vaegan_model is not None else None)
+        ckpt = trainer.prepare(resume)             # takes the run directory's lock; writes nothing yet
+        state = trainer.load_state(ckpt, "lopr")
+        if state is None and vaegan_model is None:     # the run directory changed meanwhile
+            if vaegan is None:
+                raise ValueError("a fresh LOPR run needs the VAE-GAN checkpoint (--vaegan)")
+            vaegan_model, where = _load_vaegan(vaegan)
+        m_cfg, l_cfg, t_cfg = _resolve_configs(trainer, ckpt, state, given, source)
         if state is None:
-            m_cfg = _complete_config(trainer, m_cfg, vaegan_model, where)
-        overrides = dict(train_overrides or {})
-        if steps is not None:
-            overrides["steps"] = int(steps)
-        if overrides:
-            t_cfg = dataclasses.replace(t_cfg, **overrides)
+            m_cfg = _complete_config(trainer, m_cfg, vaegan_model, where, source)
+        t_cfg = apply_overrides(t_cfg, overrides, named)
         if state is not None and (state["data"].get("store"), state["data"].get("latents")) != (store, lat_path):
             trainer.note(f"warning: resuming with data {store} / {lat_path}, the run was trained on "
                          f"{state['data'].get('store')} / {state['data'].get('latents')}")
         ds = _dataset(m_cfg, l_cfg, t_cfg, store, lat_path, split, scenes)
-        prev_det = torch.are_deterministic_algorithms_enabled()
-        if t_cfg.deterministic:
-            torch.use_deterministic_algorithms(True, warn_only=True)
-        try:
-            if state is None:
-                model = _fresh_model(trainer, m_cfg, t_cfg, vaegan_model, ds, lat_path)
-                del vaegan_model
-            else:
-                model = load_checkpoint(ckpt, device=trainer.device, weights="raw").train()
-        finally:
-            torch.use_deterministic_algorithms(prev_det)
-        if t_cfg.freeze_conditioning:
-            if model.conditioning is None:
-                raise ValueError("train.freeze_conditioning: the model has no conditioning")
-            for p in model.conditioning.parameters():
-                p.requires_grad_(False)
+        model = _build_model(trainer, ckpt, state, m_cfg, t_cfg, vaegan_model, ds, lat_path)
+        del vaegan_model
         if trainer.dist.rank > 0:
             torch.manual_seed(_rank_seed(t_cfg.seed, trainer.dist.rank, 0))
         task = LOPRTask(model, t_cfg, l_cfg, ds, rank=trainer.dist.rank)
@@ -421,6 +433,7 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
         if state is not None:
             trainer.note(f"resumed from {ckpt} at step {int(state['step'])}")
         counts = model.parameter_counts()
+        trainer.begin_writing(resume)              # every input is checked: the first write
         if trainer.dist.is_main:
             _write_run_info(trainer, model.registry_name, m_cfg, t_cfg, task.data_info, state,
                             {"loss_config": config_to_dict(l_cfg), "parameters": counts})
@@ -431,3 +444,23 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
                 "model": model.registry_name, "parameters": counts, "world_size": trainer.dist.world_size}
     finally:
         trainer.close()
+
+
+def _build_model(trainer: Trainer, ckpt, state, m_cfg, t_cfg, vaegan_model, ds, lat_path):
+    """The model to train: a fresh one (:func:`_fresh_model`) or the checkpoint's, conditioning frozen on request."""
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    if t_cfg.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        if state is None:
+            model = _fresh_model(trainer, m_cfg, t_cfg, vaegan_model, ds, lat_path)
+        else:
+            model = load_checkpoint(ckpt, device=trainer.device, weights="raw").train()
+    finally:
+        torch.use_deterministic_algorithms(prev_det)
+    if t_cfg.freeze_conditioning:
+        if model.conditioning is None:
+            raise ValueError("train.freeze_conditioning: the model has no conditioning")
+        for p in model.conditioning.parameters():
+            p.requires_grad_(False)
+    return model

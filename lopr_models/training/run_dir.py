@@ -8,8 +8,12 @@
     RUN_DIR/checkpoints/step_00001000/  checkpoints (config.json, model.safetensors, ema.safetensors,
                                         training_state.pt)
     RUN_DIR/checkpoints/latest          name of the newest complete checkpoint
+    RUN_DIR/.lopr.lock                  the writer's lock (``pid N on HOST``; see :class:`RunDirLock`)
 
-Only rank 0 of a distributed run writes here.
+Only rank 0 of a distributed run writes here, and only one training run at a time: the trainer holds
+:class:`RunDirLock` for its whole session, so a second one on the same directory fails at once with
+:class:`RunDirLocked` naming the holder. The lock is an ``flock``: the OS releases it when the holder
+dies, even by SIGKILL, so a killed run can be resumed at once.
 """
 from __future__ import annotations
 
@@ -19,9 +23,23 @@ import shutil
 import time
 from pathlib import Path
 
-from ..checkpoint import CHECKPOINT_PREFIX, _run_checkpoints, resolve_checkpoint
+from ogmkit.locks import DirLock, DirLocked
 
-__all__ = ["RunDir", "atomic_write_text"]
+from ..checkpoint import CHECKPOINT_PREFIX, _latest_in_run, _run_checkpoints, is_checkpoint
+
+__all__ = ["RunDir", "RunDirLock", "RunDirLocked", "atomic_write_text"]
+
+
+class RunDirLocked(DirLocked):
+    """Another training run writes to this run directory; the message names it and the holder."""
+
+
+class RunDirLock(DirLock):
+    """The one-writer lock of a run directory (``.lopr.lock``), held by a trainer for its session."""
+
+    lock_name = ".lopr.lock"
+    what = "training run"
+    error = RunDirLocked
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -58,10 +76,9 @@ class RunDir:
         return _run_checkpoints(self.path)
 
     def latest_checkpoint(self) -> Path | None:
-        try:
-            return resolve_checkpoint(self.path)
-        except FileNotFoundError:
-            return None
+        if is_checkpoint(self.path):
+            return self.path
+        return _latest_in_run(self.path) if self.path.is_dir() else None
 
     def mark_latest(self, ckpt: Path) -> None:
         atomic_write_text(self.checkpoints / "latest", ckpt.name + "\n")
@@ -84,14 +101,23 @@ class RunDir:
             if f.exists():
                 f.unlink()
 
-    def note(self, message: str) -> None:
-        """Append a timestamped line to ``events.log``."""
+    def note(self, message: str, when: float | None = None) -> None:
+        """Append a line to ``events.log``, stamped with ``when`` (``time.time()``; default: now)."""
         self.path.mkdir(parents=True, exist_ok=True)
         with open(self.events, "a") as fh:
-            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(when))} {message}\n")
 
     def read_run_info(self) -> dict | None:
-        return json.loads(self.run_json.read_text()) if self.run_json.is_file() else None
+        """``run.json`` (None when absent); a ValueError naming it when it is damaged."""
+        if not self.run_json.is_file():
+            return None
+        from ..jsonfile import read_json
+
+        info = read_json(self.run_json, "run info")
+        if not isinstance(info, dict) or not isinstance(info.get("sessions", []), list):
+            raise ValueError(f"{self.run_json}: not the run.json of a training run (remove it to resume with a "
+                             "new session history)")
+        return info
 
     def write_run_info(self, info: dict) -> None:
         self.path.mkdir(parents=True, exist_ok=True)

@@ -26,9 +26,11 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..checkpoint import load_checkpoint, read_checkpoint_config
-from ..registry import config_from_dict, config_to_dict
-from .config import ConfigMismatch, EngineConfig, config_diff, read_config_file, resume_diff, strip_comments
+from ..checkpoint import checkpoint_model_config, load_checkpoint
+from ..registry import ConfigError, check_config, config_from_dict, config_to_dict
+from .config import (RESUME_MUTABLE, ConfigMismatch, EngineConfig, apply_overrides, config_diff, read_config_file,
+                     resume_diff, section, state_config)
+from .config import train_config as build_train_config
 from .engine import OptimizerSpec, Phase, Trainer, TrainTask
 from .rng import seed_everything
 
@@ -61,25 +63,44 @@ class VAEGANTrainConfig(EngineConfig):
 
 def load_vaegan_config(path: str | os.PathLike | None = None, **train_overrides: Any):
     """Read a VAE-GAN config file (module docstring); ``None`` gives the defaults (paper size).
-    Returns ``(VAEGANConfig, VAEGANTrainConfig)``."""
-    from ..models.vaegan import VARIANTS, VAEGANConfig, VAEGANLossConfig
+    Returns ``(VAEGANConfig, VAEGANTrainConfig)``; ``train_overrides`` replace train fields (named
+    ``--set KEY`` in errors). Raises :class:`~lopr_models.training.config.ConfigError` naming the file
+    and the key (``FileNotFoundError`` when the file does not exist)."""
+    from ..models.vaegan import VAEGANConfig, VAEGANLossConfig
 
+    src = str(path) if path is not None else "the default config"
     data = read_config_file(path, ("model", "loss", "train", "variant"))
-    model = strip_comments(data.get("model"))
-    loss = {**strip_comments(model.pop("loss", None)), **strip_comments(data.get("loss"))}
-    variant = data.get("variant", loss.pop("variant", None))
+    model = section(data, "model", src)
+    m_loss, loss = section(model, "loss", src, "model.loss"), section(data, "loss", src)
+    model.pop("loss", None)
+    variant = data.get("variant", loss.pop("variant", m_loss.pop("variant", None)))
+    loss = {**check_config(VAEGANLossConfig, m_loss, source=src, path="model.loss", comments=True),
+            **check_config(VAEGANLossConfig, loss, source=src, path="loss", comments=True)}
+    if m_loss:
+        config_from_dict(VAEGANLossConfig, m_loss, source=src, path="model.loss", comments=True)  # its own keys named
     if variant is not None:
-        if variant not in VARIANTS:
-            raise ValueError(f"{path}: variant must be one of {sorted(VARIANTS)}, got {variant!r}")
-        kl, adv = VARIANTS[variant]
-        for k, v in (("use_kl", kl), ("use_adversarial", adv)):
-            if k in loss and bool(loss[k]) != v:
-                raise ValueError(f"{path}: variant {variant!r} sets {k}={v}, but the loss section says {loss[k]}")
-            loss[k] = v
-    loss_cfg = config_from_dict(VAEGANLossConfig, loss)
-    model_cfg = config_from_dict(VAEGANConfig, {**model, "loss": config_to_dict(loss_cfg)})
-    train_cfg = config_from_dict(VAEGANTrainConfig, {**strip_comments(data.get("train")), **train_overrides})
-    return model_cfg, train_cfg
+        _apply_variant(variant, loss, src)
+    loss_cfg = config_from_dict(VAEGANLossConfig, loss, source=src, path="loss")
+    model_cfg = config_from_dict(VAEGANConfig, {**model, "loss": loss_cfg}, source=src, path="model", comments=True,
+                                 fixed=("loss",))
+    return model_cfg, build_train_config(VAEGANTrainConfig, section(data, "train", src), train_overrides, src)
+
+
+def _apply_variant(variant: Any, loss: dict, src: str) -> None:
+    """Set ``use_kl`` / ``use_adversarial`` of the loss section from a Table 1 variant name."""
+    import difflib
+
+    from ..models.vaegan import VARIANTS
+
+    if not isinstance(variant, str) or variant not in VARIANTS:
+        close = difflib.get_close_matches(str(variant), VARIANTS, 1)
+        raise ConfigError(f"{src}: variant must be one of {', '.join(VARIANTS)}, got {variant!r}"
+                          + (f" (did you mean '{close[0]}'?)" if close else ""), src)
+    kl, adv = VARIANTS[variant]
+    for k, v in (("use_kl", kl), ("use_adversarial", adv)):
+        if k in loss and loss[k] != v:
+            raise ConfigError(f"{src}: variant {variant!r} sets {k}={v}, but the loss section says {loss[k]}", src)
+        loss[k] = v
 
 
 def _rank_seed(seed: int, rank: int, stream: int) -> int:
@@ -191,18 +212,25 @@ def _with_lpips(cfg, path):
     return dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, lpips_weights=path))
 
 
-def _resolve_configs(trainer: Trainer, ckpt, state, config, model_config, train_config, lpips_weights):
-    """``(VAEGANConfig, VAEGANTrainConfig)`` of a fresh run (given or defaults) or of the resumed one
-    (a given config must agree, bookkeeping fields aside)."""
-    from ..models.vaegan import VAEGANConfig
-    from ..objectives.vaegan import resolve_perceptual
-
+def _given_configs(config, model_config, train_config, lpips_weights, overrides: dict, named: dict):
+    """The configuration the caller gives (file / objects), or None; every config and ``--set`` error is
+    raised here, before the run directory is touched."""
     given = None
     if config is not None or model_config is not None or train_config is not None:
         m_cfg, t_cfg = load_vaegan_config(config)
         given = (model_config or m_cfg, train_config or t_cfg)
         if lpips_weights is not None:
             given = (_with_lpips(given[0], lpips_weights), given[1])
+    apply_overrides(given[1] if given is not None else load_vaegan_config(None)[1], overrides, named)
+    return given
+
+
+def _resolve_configs(trainer: Trainer, ckpt, state, given, lpips_weights):
+    """``(VAEGANConfig, VAEGANTrainConfig)`` of a fresh run (given or defaults) or of the resumed one
+    (a given config must agree, bookkeeping fields aside)."""
+    from ..models.vaegan import VAEGANConfig
+    from ..objectives.vaegan import resolve_perceptual
+
     if state is None:
         m_cfg, t_cfg = given if given is not None else load_vaegan_config(None)
         if lpips_weights is not None or m_cfg.loss.lpips_weights:
@@ -210,8 +238,8 @@ def _resolve_configs(trainer: Trainer, ckpt, state, config, model_config, train_
         choice, why = resolve_perceptual(m_cfg.loss)
         trainer.note(why)
         return dataclasses.replace(m_cfg, loss=dataclasses.replace(m_cfg.loss, perceptual=choice)), t_cfg
-    m_cfg = config_from_dict(VAEGANConfig, read_checkpoint_config(ckpt)["config"])
-    t_cfg = config_from_dict(VAEGANTrainConfig, state["train_config"])
+    m_cfg = _checkpoint_config(ckpt, VAEGANConfig)
+    t_cfg = state_config(VAEGANTrainConfig, state, "train_config", ckpt)
     if lpips_weights is not None:          # the weight file may have moved; the choice may not change
         if m_cfg.loss.perceptual != "lpips":
             raise ConfigMismatch(f"{trainer.run.path} was trained with perceptual={m_cfg.loss.perceptual!r}; "
@@ -228,9 +256,19 @@ def _resolve_configs(trainer: Trainer, ckpt, state, config, model_config, train_
             raise ConfigMismatch(f"{trainer.run.path} was trained with another configuration; to resume, give the "
                                  "same config (or none); otherwise use --no-resume or another --out. "
                                  "Differences (checkpoint -> given): " + "; ".join(diffs))
-        from .config import RESUME_MUTABLE
         t_cfg = dataclasses.replace(t_cfg, **{k: getattr(g_t, k) for k in RESUME_MUTABLE if hasattr(g_t, k)})
     return m_cfg, t_cfg
+
+
+def _checkpoint_config(ckpt, config_cls):
+    """The model config of a run's checkpoint, which must be a ``config_cls``."""
+    from ..checkpoint import CONFIG_FILE, CheckpointError
+
+    entry, cfg = checkpoint_model_config(ckpt)
+    if not isinstance(cfg, config_cls):
+        raise CheckpointError(f"{ckpt / CONFIG_FILE}: a {entry.name!r} model, not the {config_cls.__name__} "
+                              "of this run's training state")
+    return cfg
 
 
 def train_vaegan(data: str | os.PathLike | Sequence[str | os.PathLike], out: str | os.PathLike,
@@ -270,14 +308,12 @@ def train_vaegan(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
     trainer = Trainer(out, resolve_device(device), progress=progress, log=log)
     try:
         stores = [str(Path(p).resolve()) for p in ([data] if isinstance(data, (str, os.PathLike)) else data)]
-        ckpt = trainer.prepare(resume)
+        overrides, named = _overrides(train_overrides, steps)
+        given = _given_configs(config, model_config, train_config, lpips_weights, overrides, named)
+        ckpt = trainer.prepare(resume)             # takes the run directory's lock; writes nothing yet
         state = trainer.load_state(ckpt, "vaegan")
-        m_cfg, t_cfg = _resolve_configs(trainer, ckpt, state, config, model_config, train_config, lpips_weights)
-        overrides = dict(train_overrides or {})
-        if steps is not None:
-            overrides["steps"] = int(steps)
-        if overrides:
-            t_cfg = dataclasses.replace(t_cfg, **overrides)
+        m_cfg, t_cfg = _resolve_configs(trainer, ckpt, state, given, lpips_weights)
+        t_cfg = apply_overrides(t_cfg, overrides, named)
         if state is not None and state["data"].get("stores") not in (None, stores):
             trainer.note(f"warning: resuming with data {stores}, the run was trained on {state['data']['stores']}")
         ds = FrameDataset(stores, split=split, scenes=scenes, frame_stride=t_cfg.frame_stride,
@@ -300,6 +336,7 @@ def train_vaegan(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
         if state is not None:
             trainer.note(f"resumed from {ckpt} at step {int(state['step'])}")
         data_info = {"stores": stores, "split": split, "scenes": list(scenes) if scenes else None, "frames": len(ds)}
+        trainer.begin_writing(resume)              # every input is checked: the first write
         if trainer.dist.is_main:
             _write_run_info(trainer, "vaegan", m_cfg, t_cfg, data_info, state, {
                 "variant": m_cfg.loss.variant, "perceptual": m_cfg.loss.perceptual,
@@ -314,6 +351,14 @@ def train_vaegan(data: str | os.PathLike | Sequence[str | os.PathLike], out: str
                 "world_size": trainer.dist.world_size}
     finally:
         trainer.close()
+
+
+def _overrides(train_overrides: Mapping[str, Any] | None, steps: int | None) -> tuple[dict, dict]:
+    """The train fields to replace (``--set``, and ``--steps`` as ``steps``) and how errors name them."""
+    overrides = dict(train_overrides or {})
+    if steps is None:
+        return overrides, {}
+    return {**overrides, "steps": steps}, {"steps": "--steps"}
 
 
 def _write_run_info(trainer: Trainer, model_name: str, m_cfg, t_cfg, data_info: dict, state, extra: dict) -> None:
