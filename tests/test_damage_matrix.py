@@ -285,7 +285,7 @@ def test_config_damage(kind, trainer, synth_store, latents, vaegan_ckpt, tmp_pat
         ["train", "lopr", "--data", synth_store, "--latents", latents, "--vaegan", vaegan_ckpt]
     code, text = run_cli(capfd, "lopr", args + common)
     assert_clean_failure(code, text, cfg.name)
-    assert not (tmp_path / "run" / "checkpoints").exists() or not any((tmp_path / "run" / "checkpoints").iterdir())
+    assert not (tmp_path / "run").exists(), "a refused run left a run directory behind"
 
 
 def test_matrix_size():
@@ -293,3 +293,19 @@ def test_matrix_size():
     assert len(STORE_DAMAGE) >= 10 and len(CHECKPOINT_DAMAGE) >= 5 and len(CONFIG_DAMAGE) >= 4
     assert len(STORE_DAMAGE) * len(STORE_COMMANDS) + len(CHECKPOINT_DAMAGE) * len(CHECKPOINT_COMMANDS) \
         + len(CONFIG_DAMAGE) * len(TRAINERS) >= 100
+
+
+def test_debug_shows_the_traceback(damaged_stores, tmp_path, capfd, monkeypatch):
+    """``--debug`` (anywhere on the line) lets the error raise with its traceback."""
+    from ogmkit.schema import SchemaError
+
+    monkeypatch.setenv("OGMKIT_DEBUG", "0")
+    monkeypatch.setenv("LOPR_DEBUG", "0")
+    store = damaged_stores["ogm_chunk_deleted"]
+    args = ["viz", store, "--scene", SCENE, "--out", tmp_path / "v.png"]
+    code, text = run_cli(capfd, "ogmkit", args)
+    assert code == 2 and text.count("\n") == 1
+    from ogmkit.cli.main import main
+    with pytest.raises(SchemaError, match="is missing"):
+        main([str(a) for a in args] + ["--debug"])
+    assert __import__("os").environ["OGMKIT_DEBUG"] == "0"          # --debug does not outlive the command

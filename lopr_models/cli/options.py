@@ -19,9 +19,10 @@ MODEL_HELP = "a registered name (lopr list), a checkpoint directory, or a run di
 
 
 def fail(message: str) -> NoReturn:
-    """End a command with a one-line ``error: ...`` on stderr and exit code 2 (an error the user can fix)."""
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
+    """End a command with a one-line ``error: ...`` on stderr and exit code 2 (an error the user can
+    fix); with ``--debug``, inside an ``except`` block, the exception's traceback instead."""
+    from ogmkit.cli.errors import fail as _fail
+    _fail(message)
 
 
 def is_main_process() -> bool:

@@ -270,6 +270,7 @@ class Trainer:
             return self
         why = None
         if self.dist.is_main:
+            self._made_dir = not self.run.path.exists()
             try:
                 self._lock = RunDirLock(self.run.path).__enter__()
             except Exception as e:
@@ -565,5 +566,9 @@ class Trainer:
         if self._lock is not None:
             self._lock.__exit__(None, None, None)
             self._lock = None
+            if getattr(self, "_made_dir", False) and self._held is not None:   # failed before writing:
+                with contextlib.suppress(OSError):                            # leave no empty run directory
+                    (self.run.path / RunDirLock.lock_name).unlink()
+                    self.run.path.rmdir()
         self._locked = False
         self.dist.close()

@@ -15,7 +15,7 @@ import re
 import sys
 from typing import Callable, Sequence
 
-__all__ = ["run_cli", "one_line", "USER_ERRORS"]
+__all__ = ["run_cli", "one_line", "fail", "debugging", "USER_ERRORS"]
 
 #: exception types whose message is the whole story (the file and the problem)
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, FileNotFoundError, NotADirectoryError,
@@ -35,6 +35,22 @@ def one_line(exc: BaseException) -> str:
     return msg or type(exc).__name__
 
 
+def debugging() -> bool:
+    """``--debug`` was given (or OGMKIT_DEBUG / LOPR_DEBUG is set)."""
+    return any(os.environ.get(v, "") not in ("", "0") for v in ("OGMKIT_DEBUG", "LOPR_DEBUG"))
+
+
+def fail(message: str, code: int = 2):
+    """End a command with ``error: <message>`` (one line) and ``code``; under ``--debug``, called
+    from an ``except`` block, re-raise the exception being handled instead (its traceback)."""
+    import typer
+
+    if debugging() and sys.exc_info()[1] is not None:
+        raise sys.exc_info()[1]
+    typer.echo(f"error: {' '.join(str(message).split())}", err=True)
+    raise typer.Exit(code)
+
+
 def _user_error_types() -> tuple[type[BaseException], ...]:
     from ..locks import DirLocked
     from ..schema import SchemaError
@@ -48,6 +64,19 @@ def run_cli(app: Callable, prog: str, argv: Sequence[str] | None = None, env: st
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args or os.environ.get(env, "") not in ("", "0")
     args = [a for a in args if a != "--debug"]
+    before = os.environ.get("OGMKIT_DEBUG")
+    if debug:
+        os.environ["OGMKIT_DEBUG"] = "1"     # so that commands' own error handlers re-raise too (fail())
+    try:
+        _run(app, prog, args, debug)
+    finally:
+        if before is None:
+            os.environ.pop("OGMKIT_DEBUG", None)
+        else:
+            os.environ["OGMKIT_DEBUG"] = before
+
+
+def _run(app: Callable, prog: str, args: list[str], debug: bool) -> None:
     import typer
 
     # typer may vendor its own click: take the classes it raises

@@ -47,9 +47,8 @@ def scene(
         path = render_scene(store, scene, out, parse_frames(frames), cameras=cameras, maps=maps,
                             trajectory_s=trajectory, stride=stride, fps=fps)
     except (SchemaError, KeyError, ValueError) as e:
-        from .errors import one_line
-        typer.echo(f"error: {one_line(e)}", err=True)
-        raise typer.Exit(2)
+        from .errors import fail, one_line
+        fail(one_line(e))
     typer.echo(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
 
 
