@@ -288,11 +288,41 @@ def test_config_damage(kind, trainer, synth_store, latents, vaegan_ckpt, tmp_pat
     assert not (tmp_path / "run").exists(), "a refused run left a run directory behind"
 
 
+# ------------------------------------------------------------------------------ latent store damage
+def _latent_chunks(lat: Path, array: str = "mu") -> list[Path]:
+    return _chunks(lat / "scenes" / SCENE / array)
+
+
+LATENT_DAMAGE: dict[str, Callable[[Path], None]] = {
+    "mu_chunk_deleted": lambda lat: _latent_chunks(lat)[0].unlink(),
+    "mu_chunk_truncated": lambda lat: (lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]))(
+        _latent_chunks(lat)[0]),
+    "mu_chunks_bit_rot": lambda lat: [_flip_bytes(p) for p in _latent_chunks(lat)],
+    "chunk_manifest_dropped": lambda lat: _edit_json(lat / "scenes" / SCENE / "mu" / "zarr.json",
+                                                     lambda d: d["attributes"].pop("ogmkit_chunks")),
+    "root_metadata_truncated": lambda lat: (lat / "zarr.json").write_text((lat / "zarr.json").read_text()[:40]),
+    "scene_missing": lambda lat: shutil.rmtree(lat / "scenes" / SCENE),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(LATENT_DAMAGE))
+def test_latent_store_damage(kind, synth_store, latents, vaegan_ckpt, tmp_path, capfd):
+    """What `lopr encode` wrote, damaged, refused by `lopr train lopr` (its reader)."""
+    lat = tmp_path / f"{kind}.zarr"
+    shutil.copytree(latents, lat)
+    LATENT_DAMAGE[kind](lat)
+    code, text = run_cli(capfd, "lopr", ["train", "lopr", "--data", synth_store, "--latents", lat, "--vaegan",
+                                         vaegan_ckpt, "--out", tmp_path / "run", "--config",
+                                         REPO / "configs" / "lopr_tiny.json", "--steps", "2", "--workers", "0",
+                                         "--device", "cpu", "--quiet", "--set", "batch_size=4"])
+    assert_clean_failure(code, text, lat.name)
+
+
 def test_matrix_size():
     """At least 10 store x every reader, 5 checkpoint x every loader, 4 config x every trainer."""
     assert len(STORE_DAMAGE) >= 10 and len(CHECKPOINT_DAMAGE) >= 5 and len(CONFIG_DAMAGE) >= 4
     assert len(STORE_DAMAGE) * len(STORE_COMMANDS) + len(CHECKPOINT_DAMAGE) * len(CHECKPOINT_COMMANDS) \
-        + len(CONFIG_DAMAGE) * len(TRAINERS) >= 100
+        + len(CONFIG_DAMAGE) * len(TRAINERS) + len(LATENT_DAMAGE) >= 150
 
 
 def test_debug_shows_the_traceback(damaged_stores, tmp_path, capfd, monkeypatch):
