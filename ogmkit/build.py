@@ -8,6 +8,7 @@ scenes that are already complete, so a killed build resumes where it stopped.
 """
 from __future__ import annotations
 
+import os
 import shutil
 import time
 import traceback
@@ -62,6 +63,7 @@ class SceneReport:
     seconds: float = 0.0
     message: str = ""
     notes: list = field(default_factory=list)
+    threads: dict = field(default_factory=dict)   #: thread pools the building process ran with (numba, blas)
 
 
 _SOURCES: dict = {}
@@ -151,10 +153,18 @@ def _cameras(src, scene: str, timestamps: np.ndarray, size: int) -> tuple[dict |
     return dict(arrays=arrays, channels=channels), []
 
 
-def build_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, progress: Callable | None = None) -> SceneResult:
-    """The scene's arrays: fused OGMs for every LiDAR frame, poses, timestamps, cameras, maps."""
+def _source_of(job):
+    """The source a job reads: a :class:`SceneDescriptor` needs no tables, a spec opens the dataset."""
+    from .sources.descriptor import DescriptorSource, SceneDescriptor
+    return DescriptorSource(job) if isinstance(job, SceneDescriptor) else open_source(job)
+
+
+def build_scene(spec, scene: str, cfg: BuildConfig, progress: Callable | None = None) -> SceneResult:
+    """The scene's arrays: fused OGMs for every LiDAR frame, poses, timestamps, cameras, maps.
+    ``spec``: the dataset's :class:`SourceSpec`, or the scene's
+    :class:`~ogmkit.sources.descriptor.SceneDescriptor` (what parallel builds ship to workers)."""
     from .occupancy import OccupancyFusion, measure_sweep
-    src = open_source(spec)
+    src = _source_of(spec)
     info = src.scene_info(scene)
     grid = cfg.grid
     fusion = OccupancyFusion(grid=grid, model=cfg.fusion)
@@ -208,7 +218,7 @@ def build_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, progress: Callab
     elif cfg.cameras:
         notes.append("no camera channels: camera absent")
     rate = float(1e6 / np.median(np.diff(ts))) if n > 1 else 0.0
-    attrs = dict(location=info.location, source=spec.kind, rate_hz=round(rate, 3), modalities=modalities,
+    attrs = dict(location=info.location, source=src.spec.kind, rate_hz=round(rate, 3), modalities=modalities,
                  build_config=cfg.to_json(), notes=notes, camera_channels=channels,
                  map_layers=list(MAP_LAYERS) if want_map else [])
     return SceneResult(name=scene, arrays=arrays, attrs=attrs)
@@ -225,7 +235,7 @@ def run_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, store_path: str,
         res = build_scene(spec, scene, cfg, None if progress is None else (lambda d, n: progress(scene, d, n)))
         write_scene_arrays(store_path, scene, res.arrays, res.attrs)
         return SceneReport(scene, "built", frames=int(res.arrays["ogm"].shape[0]),
-                           seconds=time.perf_counter() - t0, notes=res.attrs["notes"])
+                           seconds=time.perf_counter() - t0, notes=res.attrs["notes"], threads=thread_counts())
     except SourceError as e:
         return SceneReport(scene, "failed", seconds=time.perf_counter() - t0, message=str(e))
     except Exception as e:  # noqa: BLE001 - a bug or an unforeseen fault must not stop other scenes
@@ -235,23 +245,96 @@ def run_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, store_path: str,
 
 
 # ---------------------------------------------------------------------- executors
-class LocalExecutor:
-    """Scenes in-process (workers=1) or in a pool of local processes."""
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
-    def __init__(self, workers: int = 1):
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                       # not Linux
+        return os.cpu_count() or 1
+
+
+def thread_counts() -> dict:
+    """The thread pools this process runs with: Numba's and the largest BLAS / OpenMP pool."""
+    out = {}
+    try:
+        import numba
+        out["numba"] = int(numba.get_num_threads())
+    except ImportError:
+        pass
+    try:
+        from threadpoolctl import threadpool_info
+        out["blas"] = max((int(p["num_threads"]) for p in threadpool_info()), default=1)
+    except ImportError:
+        pass
+    return out
+
+
+def _worker_start(threads: int) -> None:
+    """A build worker's one-off start-up: cap its thread pools, load the compiled kernels."""
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(threads)
+    except ImportError:
+        pass
+    import numba
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    from .occupancy import measure_sweep
+    g = GridSpec(shape=(8, 8), resolution_m=1.0)
+    measure_sweep(np.array([[1.0, 0.0, 0.5], [2.0, 1.0, -1.7]], np.float32), np.zeros(2), g)
+
+
+class LocalExecutor:
+    """Scenes in-process (workers=1) or in a pool of local processes.
+
+    Each worker runs ``threads`` threads per pool (default: the cores this process may use divided
+    by the workers, at least 1), so workers x threads never oversubscribe the cores; the limits are
+    in the workers' environment from their start (BLAS libraries read them when they load) and are
+    set again with threadpoolctl. :meth:`start` spawns the workers and pays their start-up (imports,
+    the compiled kernels) while the main process indexes the dataset.
+    """
+
+    def __init__(self, workers: int = 1, threads: int | None = None):
         self.workers = max(1, int(workers))
+        self.threads = max(1, int(threads)) if threads else max(1, available_cores() // self.workers)
+        self._pool = None
+
+    def start(self) -> "LocalExecutor":
+        if self.workers == 1 or self._pool is not None:
+            return self
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        saved = {k: os.environ.get(k) for k in THREAD_ENV}
+        os.environ.update({k: str(self.threads) for k in THREAD_ENV})
+        try:                                     # spawned children copy the environment at start
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_worker_start, initargs=(self.threads,))
+            for _ in range(self.workers):
+                self._pool.submit(int)           # spawns the workers now
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        return self
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
     def map_unordered(self, fn, jobs: list[tuple]) -> Iterable:
         if self.workers == 1:
             for job in jobs:
                 yield fn(*job)
             return
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-        with ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = [ex.submit(fn, *job) for job in jobs]
-            for f in as_completed(futs):
-                yield f.result()
+        from concurrent.futures import as_completed
+        self.start()
+        futs = [self._pool.submit(fn, *job) for job in jobs]
+        for f in as_completed(futs):
+            yield f.result()
 
 
 class DaskExecutor:
@@ -288,12 +371,39 @@ def _damaged_scenes(out: Path, cfg: BuildConfig, names: set[str], explicit: bool
     return damaged
 
 
+def _jobs(src, spec: SourceSpec, scenes: list[str], in_process: bool) -> list[tuple]:
+    """``(scene, job)`` pairs, largest first (so the last worker does not idle at the end): the
+    scene's descriptor where the source makes them and the work leaves this process, else the spec."""
+    if in_process or not hasattr(src, "describe"):
+        return [(s, spec) for s in scenes]
+    jobs = []
+    for s in scenes:
+        try:
+            jobs.append((s, src.describe(s)))
+        except SourceError:
+            jobs.append((s, spec))                 # the worker reports the fault, naming the file
+    return sorted(jobs, key=lambda sj: -getattr(sj[1], "work", 0))
+
+
 def build_store(spec: SourceSpec, out: str | Path, cfg: BuildConfig, scenes: list[str] | None = None,
                 executor=None, overwrite: bool = False, on_report: Callable | None = None,
                 frame_progress: Callable | None = None) -> list[SceneReport]:
     """Build (or resume) a store. Returns one report per requested scene."""
-    from .store import StoreLock, clean_partials, complete_scenes, consolidate, create_or_open
     out = Path(out)
+    executor = executor or LocalExecutor(1)
+    owned = isinstance(executor, LocalExecutor) and executor._pool is None
+    if hasattr(executor, "start"):
+        executor.start()                         # workers start up while the dataset is indexed
+    try:
+        return _build(spec, out, cfg, scenes, executor, overwrite, on_report, frame_progress)
+    finally:
+        if owned:
+            executor.close()
+
+
+def _build(spec: SourceSpec, out: Path, cfg: BuildConfig, scenes, executor, overwrite: bool, on_report,
+           frame_progress) -> list[SceneReport]:
+    from .store import StoreLock, clean_partials, complete_scenes, consolidate, create_or_open
     src = open_source(spec)
     available = src.scenes()
     explicit = scenes is not None
@@ -302,7 +412,6 @@ def build_store(spec: SourceSpec, out: str | Path, cfg: BuildConfig, scenes: lis
     missing = [s for s in scenes if s not in available]
     reports = [SceneReport(s, "failed", message=f"scene {s} is not in the dataset") for s in missing]
     todo_all = [s for s in scenes if s in available]
-    executor = executor or LocalExecutor(1)
     with StoreLock(out):
         create_or_open(out, cfg.grid, spec.kind, overwrite=overwrite)
         clean_partials(out)
@@ -319,7 +428,8 @@ def build_store(spec: SourceSpec, out: str | Path, cfg: BuildConfig, scenes: lis
                 todo.append(s)
         in_process = isinstance(executor, LocalExecutor) and executor.workers == 1
         extra = (frame_progress,) if in_process and frame_progress is not None else ()
-        for rep in executor.map_unordered(run_scene, [(spec, s, cfg, str(out)) + extra for s in todo]):
+        for rep in executor.map_unordered(run_scene, [(job, s, cfg, str(out)) + extra
+                                                      for s, job in _jobs(src, spec, todo, in_process)]):
             reports.append(rep)
             if rep.status == "built":
                 consolidate(out)

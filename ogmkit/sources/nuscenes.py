@@ -100,7 +100,6 @@ class NuScenesSource:
     def __init__(self, spec: SourceSpec):
         self.spec = spec
         self.root = Path(spec.dataroot)
-        self._maps = {}
         self._map_cache = {}
 
     def __getstate__(self):
@@ -207,15 +206,24 @@ class NuScenesSource:
     def frames(self, scene: str):
         chain, _ = self._lidar_records(scene)
         for i, sd in enumerate(chain):
-            pts = read_pcd_bin(self.root / sd["filename"], scene)
-            E = self._ego_from_sensor(sd)
-            # float32 transform: NaN/inf rows stay non-finite and are dropped (and counted) by the
-            # builder's pre-filter, so no separate pass over the points is needed here.
-            with np.errstate(invalid="ignore"):
-                p_ego = pts[:, :3] @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)
-            yield Frame(index=i, timestamp_us=int(sd["timestamp"]), token=sd["token"],
-                        world_from_ego=self.world_from_ego(sd), points=p_ego, sensor_origin=E[:3, 3].copy(),
-                        is_keyframe=bool(sd["is_key_frame"]), intensity=pts[:, 3])
+            yield lidar_frame(i, self.root / sd["filename"], scene, int(sd["timestamp"]), sd["token"],
+                              self.world_from_ego(sd), self._ego_from_sensor(sd), bool(sd["is_key_frame"]))
+
+    def describe(self, scene: str):
+        """The scene as a :class:`~ogmkit.sources.descriptor.SceneDescriptor` (no tables needed to build it)."""
+        from .descriptor import SceneDescriptor
+
+        chain, _ = self._lidar_records(scene)
+        info = self.scene_info(scene)
+        map_file = self.root / "maps" / "expansion" / f"{info.location}.json"
+        return SceneDescriptor(
+            spec=self.spec, info=info, lidar_files=[str(self.root / sd["filename"]) for sd in chain],
+            timestamps=np.array([sd["timestamp"] for sd in chain], np.int64), tokens=[sd["token"] for sd in chain],
+            keyframes=np.array([sd["is_key_frame"] for sd in chain], bool),
+            world_from_ego=np.stack([self.world_from_ego(sd) for sd in chain]),
+            ego_from_sensor=np.stack([self._ego_from_sensor(sd) for sd in chain]),
+            cameras=self.camera_records(scene) if info.camera_channels else {},
+            map_file=str(map_file) if info.has_map else None)
 
     # ----------------------------------------------------------------- cameras
     def camera_records(self, scene: str) -> dict[str, list[CameraRecord]]:
@@ -233,40 +241,72 @@ class NuScenesSource:
         return out
 
     # --------------------------------------------------------------------- map
-    def _map(self, location: str):
-        if location not in self._maps:
-            NuScenesMap = optional_import("nuscenes.map_expansion.map_api").NuScenesMap
-            path = self.root / "maps" / "expansion" / f"{location}.json"
-            if not path.exists():
-                raise SourceError(f"missing map expansion file {path}")
-            try:
-                self._maps[location] = NuScenesMap(dataroot=str(self.root), map_name=location)
-            except Exception as e:  # noqa: BLE001 - the devkit raises many kinds on a bad file
-                raise SourceError(f"{path}: cannot be read by NuScenesMap: {type(e).__name__}: {e}") from None
-        return self._maps[location]
-
-    def _scene_map(self, scene: str, grid, res: float):
-        """Map layers rasterised once over the scene's whole drive (axis-aligned, ``res`` metres)."""
+    def map_raster(self, scene: str, world_from_ego: np.ndarray, grid, res: float = 0.1) -> np.ndarray | None:
+        """(3, H, W) uint8 0/1 layers (drivable_area, stop_line, ped_crossing) sampled at the cell centres."""
         key = (scene, res)
         if key not in self._map_cache:
             chain, _ = self._lidar_records(scene)
             xy = np.array([self.world_from_ego(sd)[:2, 3] for sd in chain])
-            margin = float(np.hypot(*grid.extent_m)) / 2 + 2.0
-            lo, hi = xy.min(0) - margin, xy.max(0) + margin
-            size = hi - lo
-            canvas = (int(np.ceil(size[1] / res)), int(np.ceil(size[0] / res)))
-            centre = lo + np.array([canvas[1], canvas[0]]) * res / 2
-            m = self._map(self.location(scene))
-            mask = m.get_map_mask((float(centre[0]), float(centre[1]), canvas[0] * res, canvas[1] * res), 0.0,
-                                  list(MAP_LAYERS), canvas)
-            # Row r, column c of the devkit's mask is the point (x0 + (c + 0.5) res, y0 + (r + 0.5) res).
-            origin = centre - np.array([canvas[1], canvas[0]]) * res / 2
-            self._map_cache[key] = (mask.astype(np.uint8), origin)
-        return self._map_cache[key]
+            self._map_cache[key] = SceneMapRaster.of_drive(self.root, self.location(scene), xy, grid, res)
+        return self._map_cache[key].sample(world_from_ego, grid)
 
-    def map_raster(self, scene: str, world_from_ego: np.ndarray, grid, res: float = 0.1) -> np.ndarray | None:
-        """(3, H, W) uint8 0/1 layers (drivable_area, stop_line, ped_crossing) sampled at the cell centres."""
-        mask, origin = self._scene_map(scene, grid, res)
+
+def lidar_frame(i: int, path, scene: str, timestamp_us: int, token: str, world_from_ego: np.ndarray,
+                ego_from_sensor: np.ndarray, is_keyframe: bool) -> Frame:
+    """Frame ``i``: the sweep at ``path`` read and moved into the ego frame."""
+    pts = read_pcd_bin(path, scene)
+    E = ego_from_sensor
+    # float32 transform: NaN/inf rows stay non-finite and are dropped (and counted) by the builder's
+    # pre-filter, so no separate pass over the points is needed here.
+    with np.errstate(invalid="ignore"):
+        p_ego = pts[:, :3] @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)
+    return Frame(index=i, timestamp_us=timestamp_us, token=token, world_from_ego=world_from_ego, points=p_ego,
+                 sensor_origin=E[:3, 3].copy(), is_keyframe=is_keyframe, intensity=pts[:, 3])
+
+
+_MAPS: dict = {}
+
+
+def _nuscenes_map(root: Path, location: str):
+    """The map expansion of a location, loaded once per process."""
+    key = (str(root), location)
+    if key not in _MAPS:
+        NuScenesMap = optional_import("nuscenes.map_expansion.map_api").NuScenesMap
+        path = root / "maps" / "expansion" / f"{location}.json"
+        if not path.exists():
+            raise SourceError(f"missing map expansion file {path}")
+        try:
+            _MAPS[key] = NuScenesMap(dataroot=str(root), map_name=location)
+        except Exception as e:  # noqa: BLE001 - the devkit raises many kinds on a bad file
+            raise SourceError(f"{path}: cannot be read by NuScenesMap: {type(e).__name__}: {e}") from None
+    return _MAPS[key]
+
+
+class SceneMapRaster:
+    """Map layers rasterised once over a scene's whole drive (axis-aligned, ``res`` metres), then
+    sampled at each frame's cell centres: the devkit's ``get_map_mask`` once per scene instead of
+    once per frame."""
+
+    def __init__(self, mask: np.ndarray, origin: np.ndarray, res: float):
+        self.mask, self.origin, self.res = mask, origin, res
+
+    @classmethod
+    def of_drive(cls, root: Path, location: str, xy: np.ndarray, grid, res: float) -> "SceneMapRaster":
+        margin = float(np.hypot(*grid.extent_m)) / 2 + 2.0
+        lo, hi = xy.min(0) - margin, xy.max(0) + margin
+        size = hi - lo
+        canvas = (int(np.ceil(size[1] / res)), int(np.ceil(size[0] / res)))
+        centre = lo + np.array([canvas[1], canvas[0]]) * res / 2
+        m = _nuscenes_map(Path(root), location)
+        mask = m.get_map_mask((float(centre[0]), float(centre[1]), canvas[0] * res, canvas[1] * res), 0.0,
+                              list(MAP_LAYERS), canvas)
+        # Row r, column c of the devkit's mask is the point (x0 + (c + 0.5) res, y0 + (r + 0.5) res).
+        origin = centre - np.array([canvas[1], canvas[0]]) * res / 2
+        return cls(mask.astype(np.uint8), origin, res)
+
+    def sample(self, world_from_ego: np.ndarray, grid) -> np.ndarray:
+        """(3, H, W) uint8 0/1 layers (drivable_area, stop_line, ped_crossing) at the cell centres."""
+        mask, origin, res = self.mask, self.origin, self.res
         centres = grid.cell_centres().reshape(-1, 2)           # ego (x, y) of every cell, row-major
         w = centres @ world_from_ego[:2, :2].T + world_from_ego[:2, 3]
         c = np.floor((w[:, 0] - origin[0]) / res).astype(np.int64)

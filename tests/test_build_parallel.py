@@ -1,0 +1,84 @@
+"""Parallel builds: scenes shipped as descriptors (no tables in the workers), capped thread pools,
+largest scenes first."""
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ogmkit.build import BuildConfig, LocalExecutor, _jobs, build_scene, build_store, open_source
+from ogmkit.sources.base import SourceSpec
+from ogmkit.sources.descriptor import SceneDescriptor
+from ogmkit.store import SceneReader, open_store
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def spec(synth_nuscenes) -> SourceSpec:
+    return SourceSpec("nuscenes", str(synth_nuscenes), "v1.0-synth")
+
+
+def test_a_descriptor_build_equals_the_devkit_build_without_the_tables(spec, monkeypatch):
+    """Cameras and maps included; the devkit's tables are made unreachable for the descriptor build."""
+    from ogmkit.sources.nuscenes import NuScenesSource
+
+    cfg = BuildConfig()
+    scene = open_source(spec).scenes()[1]
+    want = build_scene(spec, scene, cfg)
+    desc = pickle.loads(pickle.dumps(open_source(spec).describe(scene)))
+
+    def no_tables(self):
+        raise AssertionError("a descriptor build opened the dataset's tables")
+    monkeypatch.setattr(NuScenesSource, "nusc", property(no_tables))
+    monkeypatch.setattr("ogmkit.build._SOURCES", {})
+    got = build_scene(desc, scene, cfg)
+    assert set(got.arrays) == set(want.arrays) and {"camera", "map"} <= set(got.arrays)
+    for k in want.arrays:
+        np.testing.assert_array_equal(got.arrays[k], want.arrays[k], err_msg=k)
+    assert got.attrs == want.attrs
+
+
+def test_a_descriptor_is_plain_data_and_builds_where_the_devkit_cannot_be_imported(spec, tmp_path):
+    desc = open_source(spec).describe(open_source(spec).scenes()[0])
+    blob = pickle.dumps(desc)
+    assert b"nuscenes.nuscenes" not in blob and b"NuScenes" not in blob
+    assert len(blob) < 2_000_000, len(blob)
+    (tmp_path / "d.pkl").write_bytes(blob)
+    code = (f"import sys, pickle; sys.modules['nuscenes'] = None\n"   # any import of the devkit fails
+            f"from ogmkit.build import BuildConfig, build_scene\n"
+            f"d = pickle.load(open({str(tmp_path / 'd.pkl')!r}, 'rb'))\n"
+            f"r = build_scene(d, d.name, BuildConfig(maps=False))\n"
+            f"print(r.arrays['ogm'].shape[0], 'camera' in r.arrays)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == [str(len(desc.timestamps)), "True"]
+
+
+def test_workers_run_with_capped_threads_and_build_what_one_process_builds(spec, tmp_path):
+    assert LocalExecutor(2).threads >= 1 and LocalExecutor(1, threads=3).threads == 3
+    cfg = BuildConfig(cameras=False)
+    one = build_store(spec, tmp_path / "one.zarr", cfg)
+    two = build_store(spec, tmp_path / "two.zarr", cfg, executor=LocalExecutor(2, threads=1))
+    assert [r.status for r in two] == ["built", "built"]
+    assert all(r.threads == {"numba": 1, "blas": 1} for r in two), [r.threads for r in two]
+    a, b = open_store(tmp_path / "one.zarr"), open_store(tmp_path / "two.zarr")
+    for r in one:
+        ra, rb = SceneReader(a, r.name), SceneReader(b, r.name)
+        np.testing.assert_array_equal(ra.group["ogm"][:], rb.group["ogm"][:])
+        np.testing.assert_array_equal(ra.group["map"][:], rb.group["map"][:])
+
+
+def test_jobs_go_largest_first_and_stay_specs_in_process(spec):
+    src = open_source(spec)
+    names = src.scenes()
+    in_proc = _jobs(src, spec, names, in_process=True)
+    assert [j for _, j in in_proc] == [spec] * len(names)
+    shipped = _jobs(src, spec, names, in_process=False)
+    assert all(isinstance(j, SceneDescriptor) for _, j in shipped)
+    work = [j.work for _, j in shipped]
+    assert work == sorted(work, reverse=True) and sorted(s for s, _ in shipped) == sorted(names)
