@@ -8,6 +8,19 @@ compiles the kernels, twice: OGM only (no cameras, no maps) and with six cameras
 Targets (issue 4): >= 200 frames/s OGM only, >= 40 frames/s with cameras and maps.
 Waymo: a synthetic Waymo v2 segment (64 x 2650 range images, 10 Hz) is generated (not timed) and built
 OGM only (`waymo_frames_per_s`); skip with --no-waymo.
+
+Worker scaling (skip with --no-scaling): the demo dataroot (2 scenes x 20 s at 20 Hz = 800 frames)
+built OGM only by ``ogmkit build`` in a fresh process with ``--workers 1`` and ``--workers 2``,
+alternately, ``--repeats`` times: median wall time, CPU time of the process and its workers per
+frame (``cpu_s_per_frame_*``), ``speedup_2_workers`` = wall(1) / wall(2). Fresh processes, because
+that is what a user runs: the devkit import and the workers' start-up count.
+
+Trainval-sized tables (``--trainval-fixture``, off by default: several GB of memory and minutes):
+:mod:`trainval_tables` copies the demo dataroot's tables to nuScenes trainval's row counts
+(``--fixture-scenes``, default 850); a fresh process then indexes it (devkit load and one
+descriptor per scene: ``index_s``, ``main_rss_mb``) and builds two scenes with two workers from
+descriptors (``worker_rss_mb``: the workers' peak resident memory), beside the same two-scene build
+from the demo dataroot's small tables (``worker_rss_mb_small_tables``).
 """
 from __future__ import annotations
 
@@ -22,6 +35,94 @@ from pathlib import Path
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 
+def _timed_build(dataroot: Path, out: Path, workers: int) -> tuple[float, float]:
+    """(wall s, CPU s of the process and its workers) of one ``ogmkit build`` in a fresh process."""
+    import resource
+    import subprocess
+    import sys
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "ogmkit.cli.main", "build", "nuscenes", "--dataroot", str(dataroot),
+                    "--version", "v1.0-synth", "--out", str(out), "--no-cameras", "--no-maps", "--workers",
+                    str(workers), "--overwrite"], check=True, capture_output=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+
+
+def index_and_build(dataroot: Path) -> dict:
+    """In a fresh process: index every scene (devkit + descriptors), then build two with two workers."""
+    from ogmkit.build import BuildConfig, LocalExecutor, build_store, open_source, peak_rss_mb
+    from ogmkit.sources.base import SourceSpec
+
+    spec = SourceSpec("nuscenes", str(dataroot), "v1.0-synth")
+    ex = LocalExecutor(2).start()
+    t0 = time.perf_counter()
+    src = open_source(spec)
+    names = src.scenes()
+    descriptors = [src.describe(s) for s in names]
+    index_s = time.perf_counter() - t0
+    main_rss = peak_rss_mb()
+    out = Path(tempfile.mkdtemp()) / "fx.zarr"
+    reports = build_store(spec, out, BuildConfig(cameras=False, maps=False), scenes=names[:2], executor=ex)
+    ex.close()
+    shutil.rmtree(out.parent, ignore_errors=True)
+    assert all(r.status == "built" for r in reports), reports
+    return {"scenes": len(names), "index_s": round(index_s, 2), "main_rss_mb": round(main_rss),
+            "descriptor_kb": round(sum(len(__import__("pickle").dumps(d)) for d in descriptors) / len(names) / 1e3, 1),
+            "worker_rss_mb": round(max(r.peak_rss_mb for r in reports))}
+
+
+def trainval_index(tmp: Path, scenes: int, seconds: float) -> dict:
+    import subprocess
+    import sys
+
+    from trainval_tables import make_fixture
+
+    template = demo_dataroot(tmp, seconds)
+    fixture = make_fixture(template, tmp / "trainval", scenes=scenes)
+    here = str(Path(__file__).resolve())
+    run = lambda root: json.loads(subprocess.run([sys.executable, here, "--index-child", str(root)], check=True,
+                                                 capture_output=True, text=True).stdout.splitlines()[-1])
+    small, big = run(template), run(tmp / "trainval")
+    return {"fixture_rows": fixture["rows"], "fixture_table_mb": fixture["table_mb"],
+            "fixture_generate_s": fixture["seconds"], "fixture_scenes": big["scenes"], "index_s": big["index_s"],
+            "main_rss_mb": big["main_rss_mb"], "worker_rss_mb": big["worker_rss_mb"],
+            "descriptor_kb_per_scene": big["descriptor_kb"], "index_s_small_tables": small["index_s"],
+            "main_rss_mb_small_tables": small["main_rss_mb"], "worker_rss_mb_small_tables": small["worker_rss_mb"]}
+
+
+def demo_dataroot(tmp: Path, seconds: float) -> Path:
+    """The demo dataroot (2 scenes, OGM only) of ``seconds`` seconds, generated once per run."""
+    from ogmkit.synth.write_nuscenes import SynthConfig, generate
+
+    root = tmp / f"demo-{seconds:g}s"
+    if not root.exists():
+        generate(root, SynthConfig(n_scenes=2, seconds=seconds, seed=11, cameras=False), workers=2)
+    return root
+
+
+def worker_scaling(tmp: Path, repeats: int) -> dict:
+    import statistics
+
+    if repeats == 0:
+        return {}
+    root = demo_dataroot(tmp, 20.0)
+    frames = 800
+    _timed_build(root, tmp / "scale_warm.zarr", 2)                     # kernels compiled, files cached
+    runs = {1: [], 2: []}
+    for _ in range(repeats):
+        for w in (1, 2):
+            runs[w].append(_timed_build(root, tmp / f"scale{w}.zarr", w))
+    wall = {w: statistics.median(r[0] for r in runs[w]) for w in runs}
+    cpu = {w: statistics.median(r[1] for r in runs[w]) for w in runs}
+    return {"scaling_frames": frames, "wall_s_1_worker": round(wall[1], 2), "wall_s_2_workers": round(wall[2], 2),
+            "speedup_2_workers": round(wall[1] / wall[2], 3),
+            "cpu_s_per_frame_1_worker": round(cpu[1] / frames, 5), "cpu_s_per_frame_2_workers": round(cpu[2] / frames, 5),
+            "cpu_ratio_2_to_1": round(cpu[2] / cpu[1], 3), "scaling_repeats": repeats}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--dataroot", type=Path)
@@ -29,7 +130,16 @@ def main(argv=None):
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-waymo", action="store_true")
+    p.add_argument("--no-scaling", action="store_true")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--trainval-fixture", action="store_true")
+    p.add_argument("--fixture-scenes", type=int, default=850)
+    p.add_argument("--fixture-seconds", type=float, default=20.0, help="length of the fixture's template scenes")
+    p.add_argument("--index-child", type=Path, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.index_child:
+        print(json.dumps(index_and_build(a.index_child)))
+        return
     import numba
     numba.set_num_threads(1)
     from ogmkit.build import BuildConfig, build_store, open_source
@@ -71,6 +181,10 @@ def main(argv=None):
             dt = time.perf_counter() - t0
             res["waymo_frames_per_s"] = round(sum(r.frames for r in reports) / dt, 1)
             res["waymo_frames"] = sum(r.frames for r in reports)
+        if not a.no_scaling:
+            res.update(worker_scaling(tmp, a.repeats))
+        if a.trainval_fixture:
+            res.update(trainval_index(tmp, a.fixture_scenes, a.fixture_seconds))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if a.json:

@@ -64,6 +64,7 @@ class SceneReport:
     message: str = ""
     notes: list = field(default_factory=list)
     threads: dict = field(default_factory=dict)   #: thread pools the building process ran with (numba, blas)
+    peak_rss_mb: float = 0.0     #: peak resident memory of the building process so far (:func:`peak_rss_mb`)
 
 
 _SOURCES: dict = {}
@@ -235,7 +236,8 @@ def run_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, store_path: str,
         res = build_scene(spec, scene, cfg, None if progress is None else (lambda d, n: progress(scene, d, n)))
         write_scene_arrays(store_path, scene, res.arrays, res.attrs)
         return SceneReport(scene, "built", frames=int(res.arrays["ogm"].shape[0]),
-                           seconds=time.perf_counter() - t0, notes=res.attrs["notes"], threads=thread_counts())
+                           seconds=time.perf_counter() - t0, notes=res.attrs["notes"], threads=thread_counts(),
+                           peak_rss_mb=peak_rss_mb())
     except SourceError as e:
         return SceneReport(scene, "failed", seconds=time.perf_counter() - t0, message=str(e))
     except Exception as e:  # noqa: BLE001 - a bug or an unforeseen fault must not stop other scenes
@@ -253,6 +255,20 @@ def available_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:                       # not Linux
         return os.cpu_count() or 1
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process since it started (Linux ``VmHWM``; ``ru_maxrss``, which
+    a child can inherit from its parent at fork, elsewhere)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def thread_counts() -> dict:
