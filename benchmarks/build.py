@@ -123,6 +123,50 @@ def worker_scaling(tmp: Path, repeats: int) -> dict:
             "cpu_ratio_2_to_1": round(cpu[2] / cpu[1], 3), "scaling_repeats": repeats}
 
 
+def per_core_rates(a, tmp: Path) -> dict:
+    """Frames per second per core: OGM only, with cameras and maps, and Waymo (one process)."""
+    import numba
+    numba.set_num_threads(1)
+    from ogmkit.build import BuildConfig, build_store, open_source
+    from ogmkit.sources.base import SourceSpec
+    from ogmkit.synth.write_nuscenes import SynthConfig, generate
+
+    root = a.dataroot
+    if root is None:
+        root = tmp / "ds"
+        generate(root, SynthConfig(n_scenes=2, seconds=a.seconds, seed=11), workers=2)
+    spec = SourceSpec("nuscenes", str(root), a.version)
+    scenes = open_source(spec).scenes()
+    build_store(spec, tmp / "warm.zarr", BuildConfig(), scenes=scenes[:1])      # compile + devkit load
+    res = {}
+    for label, cfg in (("ogm_only", BuildConfig(cameras=False, maps=False)),
+                       ("with_cameras_maps", BuildConfig(cameras=True, maps=True))):
+        out = tmp / f"{label}.zarr"
+        t0 = time.perf_counter()
+        reports = build_store(spec, out, cfg, scenes=scenes)
+        dt = time.perf_counter() - t0
+        frames = sum(r.frames for r in reports)
+        assert all(r.status == "built" for r in reports), reports
+        size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+        res[f"{label}_frames_per_s"] = round(frames / dt, 1)
+        res[f"{label}_bytes_per_frame"] = round(size / frames)
+    res.update(frames=frames, scenes=len(scenes), numba_threads=numba.get_num_threads(), dataroot=str(root))
+    if not a.no_waymo:
+        from ogmkit.synth.write_waymo import WaymoSynthConfig, generate_waymo
+        wroot = tmp / "waymo"
+        generate_waymo(wroot, config=WaymoSynthConfig.from_nuscenes(
+            SynthConfig(n_scenes=1, seconds=a.seconds, seed=11, cameras=False)))
+        wspec = SourceSpec("waymo", str(wroot), "training")
+        wscenes = open_source(wspec).scenes()
+        build_store(wspec, tmp / "wwarm.zarr", BuildConfig(cameras=False, maps=False), scenes=wscenes)
+        t0 = time.perf_counter()
+        reports = build_store(wspec, tmp / "waymo.zarr", BuildConfig(cameras=False, maps=False), scenes=wscenes)
+        dt = time.perf_counter() - t0
+        res["waymo_frames_per_s"] = round(sum(r.frames for r in reports) / dt, 1)
+        res["waymo_frames"] = sum(r.frames for r in reports)
+    return res
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--dataroot", type=Path)
@@ -131,6 +175,7 @@ def main(argv=None):
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-waymo", action="store_true")
     p.add_argument("--no-scaling", action="store_true")
+    p.add_argument("--no-base", action="store_true", help="skip the per-core rates (OGM, cameras, Waymo)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--trainval-fixture", action="store_true")
     p.add_argument("--fixture-scenes", type=int, default=850)
@@ -140,47 +185,9 @@ def main(argv=None):
     if a.index_child:
         print(json.dumps(index_and_build(a.index_child)))
         return
-    import numba
-    numba.set_num_threads(1)
-    from ogmkit.build import BuildConfig, build_store, open_source
-    from ogmkit.sources.base import SourceSpec
-    from ogmkit.synth.write_nuscenes import SynthConfig, generate
-
     tmp = Path(tempfile.mkdtemp())
     try:
-        root = a.dataroot
-        if root is None:
-            root = tmp / "ds"
-            generate(root, SynthConfig(n_scenes=2, seconds=a.seconds, seed=11), workers=2)
-        spec = SourceSpec("nuscenes", str(root), a.version)
-        scenes = open_source(spec).scenes()
-        build_store(spec, tmp / "warm.zarr", BuildConfig(), scenes=scenes[:1])      # compile + devkit load
-        res = {}
-        for label, cfg in (("ogm_only", BuildConfig(cameras=False, maps=False)),
-                           ("with_cameras_maps", BuildConfig(cameras=True, maps=True))):
-            out = tmp / f"{label}.zarr"
-            t0 = time.perf_counter()
-            reports = build_store(spec, out, cfg, scenes=scenes)
-            dt = time.perf_counter() - t0
-            frames = sum(r.frames for r in reports)
-            assert all(r.status == "built" for r in reports), reports
-            size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
-            res[f"{label}_frames_per_s"] = round(frames / dt, 1)
-            res[f"{label}_bytes_per_frame"] = round(size / frames)
-        res.update(frames=frames, scenes=len(scenes), numba_threads=numba.get_num_threads(), dataroot=str(root))
-        if not a.no_waymo:
-            from ogmkit.synth.write_waymo import WaymoSynthConfig, generate_waymo
-            wroot = tmp / "waymo"
-            generate_waymo(wroot, config=WaymoSynthConfig.from_nuscenes(
-                SynthConfig(n_scenes=1, seconds=a.seconds, seed=11, cameras=False)))
-            wspec = SourceSpec("waymo", str(wroot), "training")
-            wscenes = open_source(wspec).scenes()
-            build_store(wspec, tmp / "wwarm.zarr", BuildConfig(cameras=False, maps=False), scenes=wscenes)
-            t0 = time.perf_counter()
-            reports = build_store(wspec, tmp / "waymo.zarr", BuildConfig(cameras=False, maps=False), scenes=wscenes)
-            dt = time.perf_counter() - t0
-            res["waymo_frames_per_s"] = round(sum(r.frames for r in reports) / dt, 1)
-            res["waymo_frames"] = sum(r.frames for r in reports)
+        res = {} if a.no_base else per_core_rates(a, tmp)
         if not a.no_scaling:
             res.update(worker_scaling(tmp, a.repeats))
         if a.trainval_fixture:
