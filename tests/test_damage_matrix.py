@@ -98,7 +98,7 @@ STORE_DAMAGE: dict[str, Callable[[Path], None]] = {
 METADATA_INTACT = {"ogm_chunks_bit_rot"}
 
 
-def store_commands(store: Path, tmp: Path, vaegan_ckpt: Path) -> dict[str, tuple[str, list]]:
+def store_commands(store: Path, tmp: Path, vaegan_ckpt: Path, latents: Path) -> dict[str, tuple[str, list]]:
     split = tmp / "split.txt"
     split.write_text(SCENE + "\n")
     return {
@@ -115,10 +115,14 @@ def store_commands(store: Path, tmp: Path, vaegan_ckpt: Path) -> dict[str, tuple
                           "--samples", "1", "--gifs", "0", "--speed-runs", "1", "--out", tmp / "ev"]),
         "predict": ("lopr", ["predict", "--model", "fixed_frame", "--data", store, "--scene", SCENE, "--out",
                              tmp / "p.png", "--horizon", "5", "--samples", "1", "--device", "cpu"]),
+        "train_lopr": ("lopr", ["train", "lopr", "--data", store, "--latents", latents, "--vaegan", vaegan_ckpt,
+                                "--out", tmp / "lrun", "--config", REPO / "configs" / "lopr_tiny.json", "--scene",
+                                SCENE, "--steps", "2", "--workers", "0", "--device", "cpu", "--quiet", "--set",
+                                "batch_size=4"]),
     }
 
 
-STORE_COMMANDS = ("validate", "validate_deep", "viz", "train_vaegan", "encode", "eval", "predict")
+STORE_COMMANDS = ("validate", "validate_deep", "viz", "train_vaegan", "encode", "eval", "predict", "train_lopr")
 
 
 @pytest.fixture(scope="module")
@@ -133,20 +137,20 @@ def damaged_stores(synth_store, tmp_path_factory) -> dict[str, Path]:
     return out
 
 
-def test_the_good_store_passes_every_command(synth_store, vaegan_ckpt, tmp_path, capfd):
+def test_the_good_store_passes_every_command(synth_store, vaegan_ckpt, latents, tmp_path, capfd):
     """The matrix's control: the undamaged store gets exit 0 from every command."""
-    for name, (prog, args) in store_commands(synth_store, tmp_path, vaegan_ckpt).items():
+    for name, (prog, args) in store_commands(synth_store, tmp_path, vaegan_ckpt, latents).items():
         code, text = run_cli(capfd, prog, args)
         assert code == 0, (name, text[-2000:])
 
 
 @pytest.mark.parametrize("command", STORE_COMMANDS)
 @pytest.mark.parametrize("kind", sorted(STORE_DAMAGE))
-def test_store_damage(kind, command, damaged_stores, vaegan_ckpt, tmp_path, capfd):
+def test_store_damage(kind, command, damaged_stores, vaegan_ckpt, latents, tmp_path, capfd):
     store = damaged_stores[kind]
     if command == "validate" and kind in METADATA_INTACT:
         pytest.skip("metadata-intact damage is validate --deep's to find (asserted below)")
-    prog, args = store_commands(store, tmp_path, vaegan_ckpt)[command]
+    prog, args = store_commands(store, tmp_path, vaegan_ckpt, latents)[command]
     before = {p: p.stat().st_size for p in store.rglob("*") if p.is_file()}
     code, text = run_cli(capfd, prog, args)
     assert_clean_failure(code, text, store.name)
@@ -334,7 +338,7 @@ def test_debug_shows_the_traceback(damaged_stores, tmp_path, capfd, monkeypatch)
     store = damaged_stores["ogm_chunk_deleted"]
     args = ["viz", store, "--scene", SCENE, "--out", tmp_path / "v.png"]
     code, text = run_cli(capfd, "ogmkit", args)
-    assert code == 2 and text.count("\n") == 1
+    assert code == 2 and text.count("\n") == 1, text
     from ogmkit.cli.main import main
     with pytest.raises(SchemaError, match="is missing"):
         main([str(a) for a in args] + ["--debug"])
