@@ -431,8 +431,8 @@ def _build(spec: SourceSpec, out: Path, cfg: BuildConfig, scenes, executor, over
     with StoreLock(out):
         create_or_open(out, cfg.grid, spec.kind, overwrite=overwrite)
         clean_partials(out)
-        done = set(complete_scenes(out)) - _damaged_scenes(out, cfg, set(complete_scenes(out)) & set(todo_all),
-                                                           explicit=explicit)
+        complete = set(complete_scenes(out))
+        done = complete - _damaged_scenes(out, cfg, complete & set(todo_all), explicit=explicit)
         todo = []
         for s in todo_all:
             if s in done:

@@ -55,15 +55,23 @@ def _array_dirs(group_dir: Path) -> list[Path]:
                   and (p / "zarr.json").is_file())
 
 
-def _read_meta(array_dir: Path) -> dict:
-    f = array_dir / "zarr.json"
+def read_json_file(path: Path, what: str) -> dict:
+    """A JSON object file of a store; :class:`SchemaError` naming the file when absent or unreadable."""
     try:
-        meta = json.loads(f.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SchemaError(f"{f}: unreadable array metadata ({e})") from None
-    if not isinstance(meta, dict):
-        raise SchemaError(f"{f}: not a JSON object")
-    return meta
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SchemaError(f"{path} is missing ({what})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SchemaError(f"{path}: not JSON ({what}; {e})") from None
+    except OSError as e:
+        raise SchemaError(f"{path}: cannot be read ({what}; {e.strerror})") from None
+    if not isinstance(d, dict):
+        raise SchemaError(f"{path}: not a JSON object ({what})")
+    return d
+
+
+def _read_meta(array_dir: Path) -> dict:
+    return read_json_file(array_dir / "zarr.json", "array metadata")
 
 
 def write_manifest(group_dir: str | os.PathLike) -> dict:

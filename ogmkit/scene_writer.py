@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from .grid import GridSpec
-from .schema import ARRAYS, MAP_LAYERS, SchemaError, encode_ogm
+from .schema import ARRAYS, MAP_LAYERS, SchemaError, encode_ogm, rigid_error
 
 __all__ = ["write_scene", "WriteError", "prepare_scene"]
 
@@ -63,9 +63,8 @@ def _pose(pose: Any, n: int) -> np.ndarray:
     if a.dtype.kind != "f" or not np.isfinite(a).all():
         raise WriteError(f"ego_pose must hold finite floats, got dtype {a.dtype}")
     a = a.astype(np.float64)
-    R = a[:, :3, :3]
-    err = np.abs(np.einsum("tij,tkj->tik", R, R) - np.eye(3)).max(initial=0)
-    if err > 1e-4 or np.abs(a[:, 3] - [0, 0, 0, 1]).max(initial=0) > 1e-9:
+    err = rigid_error(a)
+    if err is not None:
         raise WriteError(f"ego_pose is not a rigid transform (rotation orthogonality error {err:.2g}, or the "
                          "last row is not 0 0 0 1)")
     return a

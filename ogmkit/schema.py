@@ -152,6 +152,16 @@ def scene_metadata_faults(name: str, attrs: dict, arrays: dict, grid_shape: tupl
     return faults
 
 
+def rigid_error(pose: np.ndarray) -> float | None:
+    """None when every (4, 4) pose is a rigid transform, else its rotation's orthogonality error
+    (NaN-free input)."""
+    R = pose[:, :3, :3]
+    err = float(np.abs(np.einsum("tij,tkj->tik", R, R) - np.eye(3)).max(initial=0))
+    if err > 1e-4 or np.abs(pose[:, 3] - [0, 0, 0, 1]).max(initial=0) > 1e-9:
+        return err
+    return None
+
+
 def scene_value_faults(name: str, group, modalities: dict, deep: bool = False) -> list[str]:
     """Faults found from the values: poses rigid and finite, timestamps increasing, camera indices in
     range (cheap: small arrays), and with ``deep`` every OGM and map value in range (reads them all).
@@ -161,9 +171,8 @@ def scene_value_faults(name: str, group, modalities: dict, deep: bool = False) -
     if not np.isfinite(pose).all():
         faults.append(f"scene {name}: ego_pose has non-finite values")
     else:
-        R = pose[:, :3, :3]
-        err = np.abs(np.einsum("tij,tkj->tik", R, R) - np.eye(3)).max(initial=0)
-        if err > 1e-4 or np.abs(pose[:, 3] - [0, 0, 0, 1]).max(initial=0) > 1e-9:
+        err = rigid_error(pose)
+        if err is not None:
             faults.append(f"scene {name}: ego_pose is not a rigid transform (orthogonality error {err:.2g})")
     ts = np.asarray(group["timestamp"][:])
     if len(ts) > 1 and not (np.diff(ts) > 0).all():

@@ -31,7 +31,8 @@ import numpy as np
 
 from .grid import GridSpec
 from .locks import DirLock, DirLocked
-from .integrity import CheckedArray, StoreReadError, checksum_faults, manifest_faults, write_manifest, zstd_with_checksum
+from .integrity import CheckedArray, StoreReadError, checksum_faults, manifest_faults, read_json_file, write_manifest, \
+    zstd_with_checksum
 from .schema import ARRAYS, CAMERA_SIZE, FRAMES_PER_CHUNK, SCHEMA_VERSION, SchemaError, array_attrs, \
     encode_ogm, scene_metadata_faults, scene_value_faults
 
@@ -151,21 +152,6 @@ def consolidate(path: str | Path) -> None:
         # Consolidated metadata is not yet part of the Zarr v3 specification; zarr-python supports it.
         warnings.simplefilter("ignore")
         zarr.consolidate_metadata(str(path))
-
-
-def read_json_file(path: Path, what: str) -> dict:
-    """A JSON object file of a store; :class:`SchemaError` naming the file when absent or unreadable."""
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise SchemaError(f"{path} is missing ({what})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SchemaError(f"{path}: not JSON ({what}; {e})") from None
-    except OSError as e:
-        raise SchemaError(f"{path}: cannot be read ({what}; {e.strerror})") from None
-    if not isinstance(d, dict):
-        raise SchemaError(f"{path}: not a JSON object ({what})")
-    return d
 
 
 def open_store(path: str | Path):

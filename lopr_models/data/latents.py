@@ -123,7 +123,7 @@ class LatentWindowDataset(Dataset):
 
         for name in self.scene_names:
             g = latent_scene(root, self.latents, name)
-            r = SceneReader(src, name)
+            r = SceneReader(src, name, checked=True)       # the window index checked the scene already
             n = int(g.attrs.get("n_frames", -1))
             if n != r.n_frames or g["mu"].shape[0] != r.n_frames:
                 raise ValueError(f"{self.latents}: scene {name} has {n} latent frames, the store has "

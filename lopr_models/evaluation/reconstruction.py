@@ -58,8 +58,9 @@ def reconstruction_is(model, store, scenes: Sequence[str] | None = None, max_fra
         root = store
         names = list(scenes) if scenes is not None else sorted(root["scenes"].group_keys())
     candidates = []
+    readers = {name: SceneReader(root, name) for name in names}       # each scene checked once
     for name in names:
-        r = SceneReader(root, name)
+        r = readers[name]
         stride = max(1, int(round(float(r.attrs.get("rate_hz", rate_hz)) / rate_hz)))
         for t in range(k * stride, r.n_frames, stride):
             candidates.append((name, t, t - k * stride))
@@ -74,7 +75,7 @@ def reconstruction_is(model, store, scenes: Sequence[str] | None = None, max_fra
         for c in candidates:
             by_scene.setdefault(c[0], []).append(c)
         for name, items in by_scene.items():
-            r = SceneReader(root, name)
+            r = readers[name]
             frames = r.ogm()                       # the whole scene (a few MB), read once
             tgt = frames[[t for _, t, _ in items]]
             prev = frames[[p for _, _, p in items]]
