@@ -13,11 +13,14 @@ Worker scaling (skip with --no-scaling): the demo dataroot (2 scenes x 20 s at 2
 built OGM only by ``ogmkit build`` in a fresh process with ``--workers 1`` and ``--workers 2``,
 alternately, ``--repeats`` times: median wall time, CPU time of the process and its workers per
 frame (``cpu_s_per_frame_*``), ``speedup_2_workers`` = wall(1) / wall(2). Fresh processes, because
-that is what a user runs: the devkit import and the workers' start-up count.
+that is what a user runs: the table reading and the workers' start-up count. The same on
+``--scaling-large-scenes`` scenes (default 8, the ``*_8_scenes`` figures), and from the two sizes
+the fixed cost of a build (``fixed_s_1_worker``: interpreter, imports, kernels, exit), which bounds
+the speed-up of a small build (Amdahl).
 
 Trainval-sized tables (``--trainval-fixture``, off by default: several GB of memory and minutes):
 :mod:`trainval_tables` copies the demo dataroot's tables to nuScenes trainval's row counts
-(``--fixture-scenes``, default 850); a fresh process then indexes it (devkit load and one
+(``--fixture-scenes``, default 850); a fresh process then indexes it (table load and one
 descriptor per scene: ``index_s``, ``main_rss_mb``) and builds two scenes with two workers from
 descriptors (``worker_rss_mb``: the workers' peak resident memory), beside the same two-scene build
 from the demo dataroot's small tables (``worker_rss_mb_small_tables``).
@@ -52,7 +55,7 @@ def _timed_build(dataroot: Path, out: Path, workers: int) -> tuple[float, float]
 
 
 def index_and_build(dataroot: Path) -> dict:
-    """In a fresh process: index every scene (devkit + descriptors), then build two with two workers."""
+    """In a fresh process: index every scene (tables + descriptors), then build two with two workers."""
     from ogmkit.build import BuildConfig, LocalExecutor, build_store, open_source, peak_rss_mb
     from ogmkit.sources.base import SourceSpec
 
@@ -93,23 +96,20 @@ def trainval_index(tmp: Path, scenes: int, seconds: float) -> dict:
             "main_rss_mb_small_tables": small["main_rss_mb"], "worker_rss_mb_small_tables": small["worker_rss_mb"]}
 
 
-def demo_dataroot(tmp: Path, seconds: float) -> Path:
-    """The demo dataroot (2 scenes, OGM only) of ``seconds`` seconds, generated once per run."""
+def demo_dataroot(tmp: Path, seconds: float, scenes: int = 2) -> Path:
+    """The demo dataroot (``scenes`` scenes, 2 by default, OGM only) of ``seconds`` seconds, generated once per run."""
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
 
-    root = tmp / f"demo-{seconds:g}s"
+    root = tmp / f"demo-{scenes}x{seconds:g}s"
     if not root.exists():
-        generate(root, SynthConfig(n_scenes=2, seconds=seconds, seed=11, cameras=False), workers=2)
+        generate(root, SynthConfig(n_scenes=scenes, seconds=seconds, seed=11, cameras=False), workers=2)
     return root
 
 
-def worker_scaling(tmp: Path, repeats: int) -> dict:
+def _scaling_on(root: Path, tmp: Path, frames: int, repeats: int, suffix: str = "") -> dict:
+    """Median wall and CPU of fresh ``ogmkit build`` processes with 1 and 2 workers, alternately."""
     import statistics
 
-    if repeats == 0:
-        return {}
-    root = demo_dataroot(tmp, 20.0)
-    frames = 800
     _timed_build(root, tmp / "scale_warm.zarr", 2)                     # kernels compiled, files cached
     runs = {1: [], 2: []}
     for _ in range(repeats):
@@ -117,10 +117,28 @@ def worker_scaling(tmp: Path, repeats: int) -> dict:
             runs[w].append(_timed_build(root, tmp / f"scale{w}.zarr", w))
     wall = {w: statistics.median(r[0] for r in runs[w]) for w in runs}
     cpu = {w: statistics.median(r[1] for r in runs[w]) for w in runs}
-    return {"scaling_frames": frames, "wall_s_1_worker": round(wall[1], 2), "wall_s_2_workers": round(wall[2], 2),
-            "speedup_2_workers": round(wall[1] / wall[2], 3),
-            "cpu_s_per_frame_1_worker": round(cpu[1] / frames, 5), "cpu_s_per_frame_2_workers": round(cpu[2] / frames, 5),
-            "cpu_ratio_2_to_1": round(cpu[2] / cpu[1], 3), "scaling_repeats": repeats}
+    return {f"scaling_frames{suffix}": frames, f"wall_s_1_worker{suffix}": round(wall[1], 2),
+            f"wall_s_2_workers{suffix}": round(wall[2], 2), f"speedup_2_workers{suffix}": round(wall[1] / wall[2], 3),
+            f"cpu_s_per_frame_1_worker{suffix}": round(cpu[1] / frames, 5),
+            f"cpu_s_per_frame_2_workers{suffix}": round(cpu[2] / frames, 5),
+            f"cpu_ratio_2_to_1{suffix}": round(cpu[2] / cpu[1], 3)}
+
+
+def worker_scaling(tmp: Path, repeats: int, large_scenes: int) -> dict:
+    """On the demo dataroot (2 scenes x 20 s) and, when ``large_scenes``, on one of that many 20 s
+    scenes; from the two sizes, the fixed cost of a 1-worker build (start-up and exit, what a
+    second worker cannot share): ``fixed_s_1_worker`` = wall(2 scenes) - 2 x (wall per scene)."""
+    if repeats == 0:
+        return {}
+    res = _scaling_on(demo_dataroot(tmp, 20.0), tmp, 800, repeats)
+    res["scaling_repeats"] = repeats
+    if large_scenes:
+        suffix = f"_{large_scenes}_scenes"
+        res.update(_scaling_on(demo_dataroot(tmp, 20.0, large_scenes), tmp, 400 * large_scenes, repeats, suffix))
+        per_scene = (res["wall_s_1_worker" + suffix] - res["wall_s_1_worker"]) / (large_scenes - 2)
+        res["wall_s_per_scene_1_worker"] = round(per_scene, 3)
+        res["fixed_s_1_worker"] = round(res["wall_s_1_worker"] - 2 * per_scene, 2)
+    return res
 
 
 def per_core_rates(a, tmp: Path) -> dict:
@@ -137,7 +155,7 @@ def per_core_rates(a, tmp: Path) -> dict:
         generate(root, SynthConfig(n_scenes=2, seconds=a.seconds, seed=11), workers=2)
     spec = SourceSpec("nuscenes", str(root), a.version)
     scenes = open_source(spec).scenes()
-    build_store(spec, tmp / "warm.zarr", BuildConfig(), scenes=scenes[:1])      # compile + devkit load
+    build_store(spec, tmp / "warm.zarr", BuildConfig(), scenes=scenes[:1])      # compile + table load
     res = {}
     for label, cfg in (("ogm_only", BuildConfig(cameras=False, maps=False)),
                        ("with_cameras_maps", BuildConfig(cameras=True, maps=True))):
@@ -177,6 +195,8 @@ def main(argv=None):
     p.add_argument("--no-scaling", action="store_true")
     p.add_argument("--no-base", action="store_true", help="skip the per-core rates (OGM, cameras, Waymo)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--scaling-large-scenes", type=int, default=8,
+                   help="also time worker scaling on this many 20 s scenes (0: only the demo's 2)")
     p.add_argument("--trainval-fixture", action="store_true")
     p.add_argument("--fixture-scenes", type=int, default=850)
     p.add_argument("--fixture-seconds", type=float, default=20.0, help="length of the fixture's template scenes")
@@ -189,7 +209,7 @@ def main(argv=None):
     try:
         res = {} if a.no_base else per_core_rates(a, tmp)
         if not a.no_scaling:
-            res.update(worker_scaling(tmp, a.repeats))
+            res.update(worker_scaling(tmp, a.repeats, a.scaling_large_scenes))
         if a.trainval_fixture:
             res.update(trainval_index(tmp, a.fixture_scenes, a.fixture_seconds))
     finally:

@@ -287,6 +287,17 @@ def thread_counts() -> dict:
     return out
 
 
+def load_kernels() -> None:
+    """Load every compiled kernel a build runs (from Numba's cache, or compile it) by building a
+    two-point sweep into a tiny grid: the one-off cost a process pays before its first frame."""
+    from .occupancy import OccupancyFusion, measure_sweep
+    g = GridSpec(shape=(8, 8), resolution_m=1.0)
+    m = measure_sweep(np.array([[1.0, 0.0, 0.5], [2.0, 1.0, -1.7]], np.float32), np.zeros(2), g)
+    fusion = OccupancyFusion(grid=g)
+    fusion.update(m.measurement)
+    encode_ogm(fusion.update(m.measurement, se2(0.5, 0.0, 0.1)))
+
+
 def _worker_start(threads: int) -> None:
     """A build worker's one-off start-up: cap its thread pools, load the compiled kernels."""
     try:
@@ -296,9 +307,22 @@ def _worker_start(threads: int) -> None:
         pass
     import numba
     numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-    from .occupancy import measure_sweep
-    g = GridSpec(shape=(8, 8), resolution_m=1.0)
-    measure_sweep(np.array([[1.0, 0.0, 0.5], [2.0, 1.0, -1.7]], np.float32), np.zeros(2), g)
+    load_kernels()
+
+
+def default_start_method() -> str:
+    """``fork`` where the platform has it (Linux): a worker forked from the process that loaded the
+    build's modules and kernels starts in milliseconds and shares those pages instead of paying
+    about 0.8 s of CPU for its own imports; ``spawn`` elsewhere (macOS, Windows), or when
+    ``OGMKIT_START_METHOD`` says so."""
+    import multiprocessing as mp
+    import sys
+    wanted = os.environ.get("OGMKIT_START_METHOD")
+    if wanted:
+        if wanted not in mp.get_all_start_methods():
+            raise ValueError(f"OGMKIT_START_METHOD={wanted!r}: not one of {', '.join(mp.get_all_start_methods())}")
+        return wanted
+    return "fork" if sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods() else "spawn"
 
 
 class LocalExecutor:
@@ -311,9 +335,10 @@ class LocalExecutor:
     the compiled kernels) while the main process indexes the dataset.
     """
 
-    def __init__(self, workers: int = 1, threads: int | None = None):
+    def __init__(self, workers: int = 1, threads: int | None = None, start_method: str | None = None):
         self.workers = max(1, int(workers))
         self.threads = max(1, int(threads)) if threads else max(1, available_cores() // self.workers)
+        self.start_method = start_method or default_start_method()
         self._pool = None
 
     def start(self) -> "LocalExecutor":
@@ -321,13 +346,15 @@ class LocalExecutor:
             return self
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
+        if self.start_method == "fork":
+            load_kernels()                       # once, here: every forked worker inherits them
         saved = {k: os.environ.get(k) for k in THREAD_ENV}
         os.environ.update({k: str(self.threads) for k in THREAD_ENV})
-        try:                                     # spawned children copy the environment at start
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+        try:                                     # children copy the environment at start
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context(self.start_method),
                                              initializer=_worker_start, initargs=(self.threads,))
             for _ in range(self.workers):
-                self._pool.submit(int)           # spawns the workers now
+                self._pool.submit(int)           # starts the workers now
         finally:
             for k, v in saved.items():
                 if v is None:

@@ -13,6 +13,7 @@ __all__ = [
     "yaw_from_quaternion",
     "matrix_from_pose",
     "transform_points",
+    "rigid_xyz_f32",
     "se2",
     "se2_from_pose",
     "relative_se2",
@@ -55,6 +56,22 @@ def transform_points(parent_from_frame: np.ndarray, points: np.ndarray) -> np.nd
     out = np.array(p, dtype=np.float64, copy=True)
     m = np.asarray(parent_from_frame, dtype=np.float64)
     out[:, :3] = p[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    return out
+
+
+def rigid_xyz_f32(parent_from_frame: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` float32: the first three columns of ``points`` moved by a 4x4 transform.
+
+    Nine column-wise multiply-adds instead of a matrix product: BLAS would copy the strided
+    ``points[:, :3]`` first and, with several BLAS threads, wake them all for a 3x3 product; this
+    is about 3x faster for a 34k-point sweep. Non-finite rows stay non-finite."""
+    R = np.asarray(parent_from_frame[:3, :3], np.float32)
+    t = np.asarray(parent_from_frame[:3, 3], np.float32)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    out = np.empty((points.shape[0], 3), np.float32)
+    with np.errstate(invalid="ignore"):
+        for i in range(3):
+            out[:, i] = x * R[i, 0] + y * R[i, 1] + z * R[i, 2] + t[i]
     return out
 
 

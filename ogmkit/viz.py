@@ -298,7 +298,7 @@ def render_nuscenes_sweep(dataroot: str | Path, sample_data: str, out: str | Pat
             raise ValueError(f"{root}: no v1.0-* version folder")
         version = found[0]
     src = NuScenesSource(SourceSpec("nuscenes", str(root), version))
-    sd = src.nusc.get("sample_data", sample_data)
+    sd = src.tables.get("sample_data", sample_data)
     pts = read_pcd_bin(root / sd["filename"])
     E = src._ego_from_sensor(sd)
     p = pts[:, :3] @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)

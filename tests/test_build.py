@@ -271,9 +271,9 @@ def test_missing_map_expansion_makes_map_absent(broken, tmp_path):
 def test_missing_table_and_unknown_version_are_clear_errors(broken, tmp_path):
     r = _build(broken, tmp_path / "o.zarr", "--version", "v1.0-nope")
     assert r.exit_code == 2 and "no version folder 'v1.0-nope'" in flat(r.output) and "v1.0-synth" in flat(r.output)
-    (broken / VERSION / "sample_annotation.json").unlink()
+    (broken / VERSION / "ego_pose.json").unlink()
     r = _build(broken, tmp_path / "o.zarr")
-    assert r.exit_code == 2 and "missing table" in flat(r.output) and "sample_annotation.json" in flat(r.output)
+    assert r.exit_code == 2 and "missing table" in flat(r.output) and "ego_pose.json" in flat(r.output)
 
 
 def test_split_selection(synth_nuscenes, tmp_path):

@@ -23,8 +23,8 @@ def spec(synth_nuscenes) -> SourceSpec:
     return SourceSpec("nuscenes", str(synth_nuscenes), "v1.0-synth")
 
 
-def test_a_descriptor_build_equals_the_devkit_build_without_the_tables(spec, monkeypatch):
-    """Cameras and maps included; the devkit's tables are made unreachable for the descriptor build."""
+def test_a_descriptor_build_equals_the_table_build_without_the_tables(spec, monkeypatch):
+    """Cameras and maps included; the tables are made unreachable for the descriptor build."""
     from ogmkit.sources.nuscenes import NuScenesSource
 
     cfg = BuildConfig()
@@ -34,7 +34,7 @@ def test_a_descriptor_build_equals_the_devkit_build_without_the_tables(spec, mon
 
     def no_tables(self):
         raise AssertionError("a descriptor build opened the dataset's tables")
-    monkeypatch.setattr(NuScenesSource, "nusc", property(no_tables))
+    monkeypatch.setattr(NuScenesSource, "tables", property(no_tables))
     monkeypatch.setattr("ogmkit.build._SOURCES", {})
     got = build_scene(desc, scene, cfg)
     assert set(got.arrays) == set(want.arrays) and {"camera", "map"} <= set(got.arrays)
@@ -59,18 +59,35 @@ def test_a_descriptor_is_plain_data_and_builds_where_the_devkit_cannot_be_import
     assert out.stdout.split() == [str(len(desc.timestamps)), "True"]
 
 
-def test_workers_run_with_capped_threads_and_build_what_one_process_builds(spec, tmp_path):
+@pytest.fixture(scope="module")
+def one_process(spec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("one") / "one.zarr"
+    return build_store(spec, out, BuildConfig(cameras=False)), open_store(out)
+
+
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_workers_run_with_capped_threads_and_build_what_one_process_builds(spec, one_process, tmp_path,
+                                                                          start_method):
+    """Forked workers (Linux's default) and spawned ones (macOS, Windows) alike."""
     assert LocalExecutor(2).threads >= 1 and LocalExecutor(1, threads=3).threads == 3
-    cfg = BuildConfig(cameras=False)
-    one = build_store(spec, tmp_path / "one.zarr", cfg)
-    two = build_store(spec, tmp_path / "two.zarr", cfg, executor=LocalExecutor(2, threads=1))
+    reports, a = one_process
+    ex = LocalExecutor(2, threads=1, start_method=start_method)
+    two = build_store(spec, tmp_path / "two.zarr", BuildConfig(cameras=False), executor=ex)
     assert [r.status for r in two] == ["built", "built"]
     assert all(r.threads == {"numba": 1, "blas": 1} for r in two), [r.threads for r in two]
-    a, b = open_store(tmp_path / "one.zarr"), open_store(tmp_path / "two.zarr")
-    for r in one:
+    b = open_store(tmp_path / "two.zarr")
+    for r in reports:
         ra, rb = SceneReader(a, r.name), SceneReader(b, r.name)
         np.testing.assert_array_equal(ra.group["ogm"][:], rb.group["ogm"][:])
         np.testing.assert_array_equal(ra.group["map"][:], rb.group["map"][:])
+
+
+def test_the_start_method_is_fork_on_linux_and_can_be_chosen(monkeypatch):
+    from ogmkit.build import default_start_method
+    monkeypatch.delenv("OGMKIT_START_METHOD", raising=False)
+    assert default_start_method() == ("fork" if sys.platform.startswith("linux") else "spawn")
+    monkeypatch.setenv("OGMKIT_START_METHOD", "spawn")
+    assert LocalExecutor(2).start_method == "spawn"
 
 
 def test_jobs_go_largest_first_and_stay_specs_in_process(spec):

@@ -147,6 +147,8 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
     except (ImportError, OSError) as e:      # no `dist` extra, or no scheduler at that address
         fail(f"--executor dask: {e}")
     target = wanted or available
+    if isinstance(ex, LocalExecutor):
+        ex.start()                           # workers fork before the progress display starts its thread
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as prog:
         overall = prog.add_task("scenes", total=len(target))
@@ -174,6 +176,9 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
         except OSError as e:                 # e.g. no permission to create the store
             error = (f"{out}: cannot write the store ({e.strerror or e}"
                      f"{': ' + e.filename if e.filename else ''})", 2)
+        finally:
+            if isinstance(ex, LocalExecutor):
+                ex.close()
         if error is not None:
             prog.live.transient = True       # a refused build leaves its error line alone, no empty bars
     if error is not None:

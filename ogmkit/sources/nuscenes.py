@@ -7,7 +7,6 @@ and fails with the name of the first missing file.
 """
 from __future__ import annotations
 
-import json
 import os
 from functools import cached_property
 from pathlib import Path
@@ -15,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .._optional import optional_import
-from ..geometry import matrix_from_pose
+from ..geometry import matrix_from_pose, rigid_xyz_f32
 from .base import CameraRecord, Frame, SceneInfo, SourceError, SourceSpec
 
 CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
@@ -34,50 +33,6 @@ def table_versions(root: str | Path) -> list[str]:
         return []
 
 
-def _check_table(path: Path, table, indexed: bool) -> None:
-    """A table is a list of records; the devkit indexes ``indexed`` tables by each record's token."""
-    if not isinstance(table, list):
-        raise SourceError(f"{path}: expected a JSON list of records, found a {type(table).__name__}")
-    if not indexed:
-        return
-    for i, rec in enumerate(table):
-        if not isinstance(rec, dict) or "token" not in rec:
-            raise SourceError(f"{path}: record {i} is not an object with a 'token'")
-
-
-_DEVKIT = None
-_LIDAR_TASKS = ("lidarseg", "panoptic")   #: tables the devkit indexes beyond ``table_names``
-
-
-def _devkit_class():
-    """The devkit's ``NuScenes`` with table loading that names the file on any fault (a missing,
-    unreadable or malformed table is a :class:`SourceError`, not a bare ``JSONDecodeError``)."""
-    global _DEVKIT
-    if _DEVKIT is None:
-        NuScenes = optional_import("nuscenes.nuscenes").NuScenes
-
-        class _NuScenes(NuScenes):
-            def __load_table__(self, table_name):
-                path = Path(self.table_root) / f"{table_name}.json"
-                try:
-                    table = super().__load_table__(table_name)
-                except FileNotFoundError:
-                    raise SourceError(f"{self.dataroot}: cannot open version {self.version}: missing table "
-                                      f"{path}") from None
-                except json.JSONDecodeError as e:
-                    raise SourceError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") \
-                        from None
-                except UnicodeDecodeError:
-                    raise SourceError(f"{path}: not UTF-8 text, cannot be a nuScenes table") from None
-                except OSError as e:
-                    raise SourceError(f"{path}: cannot be read ({e.strerror or e})") from None
-                _check_table(path, table, table_name in self.table_names or table_name in _LIDAR_TASKS)
-                return table
-
-        _DEVKIT = _NuScenes
-    return _DEVKIT
-
-
 def read_pcd_bin(path: str | Path, scene: str = "") -> np.ndarray:
     """Read a nuScenes ``.pcd.bin`` (N x 5 float32). Raises SourceError on a missing or truncated file."""
     path = Path(path)
@@ -93,7 +48,8 @@ def read_pcd_bin(path: str | Path, scene: str = "") -> np.ndarray:
 
 
 class NuScenesSource:
-    """Reads a nuScenes dataroot (any version folder) through the official devkit."""
+    """Reads a nuScenes dataroot (any version folder): its tables through :class:`NuScenesTables`, its
+    map expansion through the devkit's ``NuScenesMap``."""
 
     kind = "nuscenes"
 
@@ -103,15 +59,17 @@ class NuScenesSource:
         self._map_cache = {}
 
     def __getstate__(self):
-        # Re-open the devkit in the receiving process (it is large and cheap to reload per worker).
+        # The tables are re-read in the receiving process (large to ship, quick to read).
         return {"spec": self.spec}
 
     def __setstate__(self, state):
         self.__init__(state["spec"])
 
     @cached_property
-    def nusc(self):
-        NuScenes = _devkit_class()
+    def tables(self):
+        """The version's tables a build reads (:class:`~ogmkit.sources.nuscenes_tables.NuScenesTables`,
+        the devkit's ``get`` and reverse index without loading annotations or importing the devkit)."""
+        from .nuscenes_tables import NuScenesTables
         table_root = self.root / self.spec.version
         if not self.root.is_dir():
             raise SourceError(f"dataroot {self.root} does not exist" if not self.root.exists()
@@ -119,48 +77,41 @@ class NuScenesSource:
         if not self.spec.version or not table_root.is_dir():
             found = table_versions(self.root)
             raise SourceError(f"{self.root}: no version folder {self.spec.version!r} (found: {found or 'none'})")
-        try:
-            return NuScenes(version=self.spec.version, dataroot=str(self.root), verbose=False)
-        except FileNotFoundError as e:
-            raise SourceError(f"{self.root}: cannot open version {self.spec.version}: missing "
-                              f"{e.filename}") from None
-        except (ValueError, KeyError, TypeError, AssertionError) as e:
-            raise SourceError(f"{self.root}: cannot open version {self.spec.version}: {type(e).__name__}: {e}") \
-                from None
+        return NuScenesTables(self.root, self.spec.version)
 
     # ------------------------------------------------------------------ scenes
     def scenes(self) -> list[str]:
-        return [s["name"] for s in self.nusc.scene]
+        return [s["name"] for s in self.tables.scene]
 
     def _scene(self, name: str) -> dict:
-        for s in self.nusc.scene:
+        for s in self.tables.scene:
             if s["name"] == name:
                 return s
         raise SourceError(f"scene {name} is not in {self.root}/{self.spec.version}")
 
     def location(self, scene: str) -> str:
-        return self.nusc.get("log", self._scene(scene)["log_token"])["location"]
+        return self.tables.get("log", self._scene(scene)["log_token"])["location"]
 
     def _chain(self, scene: str, channel: str) -> list[dict]:
         """All sample_data of a channel in the scene, in time order (keyframes and sweeps)."""
-        nusc = self.nusc
+        tables = self.tables
         s = self._scene(scene)
-        first = nusc.get("sample", s["first_sample_token"])
+        first = tables.get("sample", s["first_sample_token"])
         if channel not in first["data"]:
             return []
-        sd = nusc.get("sample_data", first["data"][channel])
+        sd = tables.get("sample_data", first["data"][channel])
 
         def in_scene(rec):
-            return bool(rec["sample_token"]) and nusc.get("sample", rec["sample_token"])["scene_token"] == s["token"]
+            return bool(rec["sample_token"]) and tables.get("sample", rec["sample_token"])["scene_token"] == s["token"]
 
         while sd["prev"]:
-            prev = nusc.get("sample_data", sd["prev"])
+            prev = tables.get("sample_data", sd["prev"])
             if not in_scene(prev):
                 break
             sd = prev
         out = [sd]
         while sd["next"]:
-            sd = nusc.get("sample_data", sd["next"])
+            sd = tables.get("sample_data", sd["next"])
             if not in_scene(sd):
                 break
             out.append(sd)
@@ -183,7 +134,7 @@ class NuScenesSource:
         ts = np.array([sd["timestamp"] for sd in chain])
         rate = float(1e6 / np.median(np.diff(ts))) if len(ts) > 1 else 0.0
         cams = []
-        first = self.nusc.get("sample", self._scene(scene)["first_sample_token"])
+        first = self.tables.get("sample", self._scene(scene)["first_sample_token"])
         for ch in CAMERA_CHANNELS:
             if ch in first["data"]:
                 cams.append(ch)
@@ -196,11 +147,11 @@ class NuScenesSource:
 
     # ------------------------------------------------------------------ frames
     def _ego_from_sensor(self, sd: dict) -> np.ndarray:
-        cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        cs = self.tables.get("calibrated_sensor", sd["calibrated_sensor_token"])
         return matrix_from_pose(cs["translation"], cs["rotation"])
 
     def world_from_ego(self, sd: dict) -> np.ndarray:
-        ep = self.nusc.get("ego_pose", sd["ego_pose_token"])
+        ep = self.tables.get("ego_pose", sd["ego_pose_token"])
         return matrix_from_pose(ep["translation"], ep["rotation"])
 
     def frames(self, scene: str):
@@ -231,7 +182,7 @@ class NuScenesSource:
         for ch in self.scene_info(scene).camera_channels:
             recs = []
             for sd in self._chain(scene, ch):
-                cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+                cs = self.tables.get("calibrated_sensor", sd["calibrated_sensor_token"])
                 recs.append(CameraRecord(channel=ch, timestamp_us=int(sd["timestamp"]),
                                          path=str(self.root / sd["filename"]),
                                          intrinsic=np.array(cs["camera_intrinsic"], np.float64),
@@ -256,10 +207,9 @@ def lidar_frame(i: int, path, scene: str, timestamp_us: int, token: str, world_f
     """Frame ``i``: the sweep at ``path`` read and moved into the ego frame."""
     pts = read_pcd_bin(path, scene)
     E = ego_from_sensor
-    # float32 transform: NaN/inf rows stay non-finite and are dropped (and counted) by the builder's
-    # pre-filter, so no separate pass over the points is needed here.
-    with np.errstate(invalid="ignore"):
-        p_ego = pts[:, :3] @ E[:3, :3].T.astype(np.float32) + E[:3, 3].astype(np.float32)
+    # NaN/inf rows stay non-finite and are dropped (and counted) by the builder's pre-filter, so no
+    # separate pass over the points is needed here.
+    p_ego = rigid_xyz_f32(E, pts)
     return Frame(index=i, timestamp_us=timestamp_us, token=token, world_from_ego=world_from_ego, points=p_ego,
                  sensor_origin=E[:3, 3].copy(), is_keyframe=is_keyframe, intensity=pts[:, 3])
 
