@@ -1,12 +1,14 @@
 """Throughput of lopr_models.data.OGMSequenceDataset through a DataLoader, against a tiny model's step.
 
-    python benchmarks/dataset.py [--store PATH] [--workers 2] [--batch-size 8] [--batches 40] [--json]
+    python benchmarks/dataset.py [--store PATH] [--workers 2] [--batch-size 8] [--batches 40]
+                                 [--camera-codec jpeg|zstd|...] [--json]
 
 Without ``--store`` it generates a synthetic nuScenes dataroot (2 scenes x 10 s at 20 Hz, cameras at
 12 Hz) and builds it into a store in a temporary folder (about 1-2 minutes). Windows are 5 + 15
 frames at 10 Hz (stride 2), shuffled, batch 8, ``num_workers=2``. Three configurations: OGM only;
 OGM + the six cameras of each observed frame; everything (OGM, cameras, maps, trajectory, location)
-with all 16 augmentations. The first batch (worker start-up) is not timed.
+with all 16 augmentations. The first batch (worker start-up) is not timed. ``--camera-codec`` builds
+the synthetic store with another camera codec (the output's ``camera_codec`` names the store's).
 
 In the same run it times one training step (forward, BCE loss, backward, Adam) of a tiny
 three-layer conv predictor (5 observed frames in, 15 future frames out, 32 channels) at batch 8 on
@@ -27,7 +29,7 @@ from torch import nn
 
 from _common import cpu_name  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
 
-def build_synthetic(root: Path, seconds: float) -> tuple[Path, float]:
+def build_synthetic(root: Path, seconds: float, camera_codec: str | None = None) -> tuple[Path, float]:
     from ogmkit.build import BuildConfig, build_store
     from ogmkit.sources.base import SourceSpec
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
@@ -35,11 +37,22 @@ def build_synthetic(root: Path, seconds: float) -> tuple[Path, float]:
     t0 = time.perf_counter()
     generate(root / "nuscenes", SynthConfig(n_scenes=2, seconds=seconds))
     out = root / "data.zarr"
-    reports = build_store(SourceSpec("nuscenes", str(root / "nuscenes"), "v1.0-synth"), out, BuildConfig())
+    cfg = BuildConfig() if camera_codec is None else BuildConfig(camera_codec=camera_codec)
+    reports = build_store(SourceSpec("nuscenes", str(root / "nuscenes"), "v1.0-synth"), out, cfg)
     bad = [r for r in reports if r.status == "failed"]
     if bad:
         raise SystemExit(f"build failed: {bad}")
     return out, time.perf_counter() - t0
+
+
+def _camera_codec(store: Path) -> str:
+    """How the store's first scene keeps its camera images (``zstd``: raw pixels)."""
+    for meta in sorted(Path(store).glob("scenes/*/camera/zarr.json")):
+        first = json.loads(meta.read_text())["codecs"][0]
+        if first["name"] == "ogmkit.image":
+            return f"{first['configuration']['format']} q{first['configuration']['quality']}"
+        return "zstd (raw pixels)"
+    return "no cameras"
 
 
 def loader_rate(store: Path, batches: int, batch_size: int, workers: int, **kw) -> dict:
@@ -102,6 +115,7 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--batches", type=int, default=40, help="timed batches per configuration")
+    p.add_argument("--camera-codec", help="how the synthetic store keeps its images (default: the build's)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
 
@@ -110,8 +124,9 @@ def main(argv=None):
     store = a.store
     if store is None:
         tmp = tempfile.TemporaryDirectory(prefix="lopr-bench-")
-        store, build_s = build_synthetic(Path(tmp.name), a.seconds)
+        store, build_s = build_synthetic(Path(tmp.name), a.seconds, a.camera_codec)
     try:
+        codec = _camera_codec(store)
         configs = {
             "ogm": dict(),
             "cameras": dict(cameras=True),
@@ -125,6 +140,7 @@ def main(argv=None):
     res = dict(
         benchmark="dataset", date=time.strftime("%Y-%m-%d"), cpu=cpu_name(), torch_threads=torch.get_num_threads(),
         store=str(a.store) if a.store else f"synthetic 2 scenes x {a.seconds:g} s (built in {build_s:.0f} s)",
+        camera_codec=codec,
         workers=a.workers, batch_size=a.batch_size, window="5 + 15 frames at 10 Hz",
         samples_per_s=rates["ogm"]["samples_per_s"], samples_per_s_cameras=rates["cameras"]["samples_per_s"],
         samples_per_s_all=rates["all"]["samples_per_s"], detail=rates,

@@ -20,7 +20,7 @@ import numpy as np
 
 from .geometry import se2
 from .grid import GridSpec
-from .schema import CAMERA_SIZE, MAP_LAYERS, encode_ogm
+from .schema import CAMERA_SIZE, DEFAULT_CAMERA_CODEC, DEFAULT_CAMERA_QUALITY, MAP_LAYERS, encode_ogm
 from .sources.base import SourceError, SourceSpec
 
 
@@ -37,6 +37,8 @@ class BuildConfig:
     cameras: bool = True
     maps: bool = True
     camera_size: int = CAMERA_SIZE
+    camera_codec: str = DEFAULT_CAMERA_CODEC   #: jpeg | webp | avif (lossy), png | zstd (lossless)
+    camera_quality: int = DEFAULT_CAMERA_QUALITY  #: 1-100, for the lossy codecs
 
     @property
     def grid(self) -> GridSpec:
@@ -234,7 +236,7 @@ def run_scene(spec: SourceSpec, scene: str, cfg: BuildConfig, store_path: str,
         progress(scene, 0, 1)
     try:
         res = build_scene(spec, scene, cfg, None if progress is None else (lambda d, n: progress(scene, d, n)))
-        write_scene_arrays(store_path, scene, res.arrays, res.attrs)
+        write_scene_arrays(store_path, scene, res.arrays, res.attrs, cfg.camera_codec, cfg.camera_quality)
         return SceneReport(scene, "built", frames=int(res.arrays["ogm"].shape[0]),
                            seconds=time.perf_counter() - t0, notes=res.attrs["notes"], threads=thread_counts(),
                            peak_rss_mb=peak_rss_mb())

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from .grid import GridSpec
-from .schema import ARRAYS, MAP_LAYERS, SchemaError, encode_ogm, rigid_error
+from .schema import ARRAYS, DEFAULT_CAMERA_CODEC, DEFAULT_CAMERA_QUALITY, MAP_LAYERS, SchemaError, encode_ogm, rigid_error
 
 __all__ = ["write_scene", "WriteError", "prepare_scene"]
 
@@ -143,10 +143,12 @@ def prepare_scene(name: str, ogm: Any, ego_pose: Any, timestamp: Any, grid: Grid
 
 
 def write_scene(store: str | os.PathLike, name: str, ogm: Any, ego_pose: Any, timestamp: Any, *,
-                grid: GridSpec | None = None, overwrite: bool = False, **kwargs: Any) -> Path:
+                grid: GridSpec | None = None, overwrite: bool = False, camera_codec: str = DEFAULT_CAMERA_CODEC,
+                camera_quality: int = DEFAULT_CAMERA_QUALITY, **kwargs: Any) -> Path:
     """Check and write one scene of your own to ``store`` (created when absent; see the module
     docstring). ``grid`` is needed to create a store and must match an existing one's. An existing
-    scene of that name is replaced only with ``overwrite``. Returns the scene's directory."""
+    scene of that name is replaced only with ``overwrite``. Camera images are stored with
+    ``camera_codec`` (``"zstd"`` or ``"png"`` to keep them bit-exact). Returns the scene's directory."""
     from .store import StoreLock, consolidate, create_or_open, open_store, write_scene_arrays
 
     store = Path(store)
@@ -164,6 +166,6 @@ def write_scene(store: str | os.PathLike, name: str, ogm: Any, ego_pose: Any, ti
         create_or_open(store, grid, "user")
         if (store / "scenes" / name).exists() and not overwrite:
             raise WriteError(f"{store} already has a scene {name!r}; pass overwrite=True to replace it")
-        write_scene_arrays(store, name, arrays, attrs)
+        write_scene_arrays(store, name, arrays, attrs, camera_codec, camera_quality)
         consolidate(store)
     return store / "scenes" / name

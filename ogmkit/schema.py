@@ -35,8 +35,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: 2: every chunk written, Zstandard content checksums, a per-scene chunk manifest (:mod:`ogmkit.integrity`)
-SCHEMA_VERSION = 2
+#: 2: every chunk written, Zstandard content checksums, a per-scene chunk manifest (:mod:`ogmkit.integrity`);
+#: 3: camera images may be stored as image files (:mod:`ogmkit.image_codec`), which older ogmkit cannot decode
+SCHEMA_VERSION = 3
+READABLE_SCHEMA_VERSIONS = (2, 3)   #: a version-2 store is a version-3 store whose cameras are raw pixels
+#: how the build stores camera images by default (``BuildConfig.camera_codec``; docs/store.md, "Camera images")
+DEFAULT_CAMERA_CODEC = "jpeg"
+DEFAULT_CAMERA_QUALITY = 90
 
 OGM_SCALE = 1.0 / 254.0        #: stored uint8 q decodes to p = q / 254 (127 -> 0.5 exactly)
 MAP_LAYERS = ("drivable_area", "stop_line", "ped_crossing")

@@ -33,14 +33,17 @@ from .grid import GridSpec
 from .locks import DirLock, DirLocked
 from .integrity import CheckedArray, StoreReadError, checksum_faults, manifest_faults, read_json_file, write_manifest, \
     zstd_with_checksum
-from .schema import ARRAYS, CAMERA_SIZE, FRAMES_PER_CHUNK, SCHEMA_VERSION, SchemaError, array_attrs, \
-    encode_ogm, scene_metadata_faults, scene_value_faults
+from .schema import ARRAYS, CAMERA_SIZE, DEFAULT_CAMERA_CODEC, DEFAULT_CAMERA_QUALITY, FRAMES_PER_CHUNK, \
+    READABLE_SCHEMA_VERSIONS, SCHEMA_VERSION, SchemaError, array_attrs, encode_ogm, scene_metadata_faults, \
+    scene_value_faults
 
 PARTIAL_PREFIX = ".partial-"
 
 
 def _zarr():
     import zarr
+
+    from . import image_codec  # noqa: F401 - registers the camera images' codec with Zarr
     return zarr
 
 
@@ -111,10 +114,13 @@ def clean_partials(path: str | Path) -> list[str]:
     return removed
 
 
-def write_scene_arrays(path: str | Path, name: str, arrays: dict, attrs: dict) -> None:
+def write_scene_arrays(path: str | Path, name: str, arrays: dict, attrs: dict,
+                       camera_codec: str = DEFAULT_CAMERA_CODEC, camera_quality: int = DEFAULT_CAMERA_QUALITY) -> None:
     """Write one scene atomically: all arrays under a partial name (every chunk, checksummed), its
     manifest, then mark it complete and rename. ``arrays`` must already follow the schema (the
-    public, checking writer is :func:`ogmkit.scene_writer.write_scene`)."""
+    public, checking writer is :func:`ogmkit.scene_writer.write_scene`). The camera images are
+    stored with ``camera_codec`` at ``camera_quality`` (:func:`ogmkit.image_codec.camera_codecs`)."""
+    from .image_codec import camera_codecs
     zarr = _zarr()
     path = Path(path)
     partial = path / "scenes" / f"{PARTIAL_PREFIX}{name}"
@@ -132,9 +138,11 @@ def write_scene_arrays(path: str | Path, name: str, arrays: dict, attrs: dict) -
         if key == "camera":
             chunks = [1] + list(value.shape[1:])
         dtype = str if spec.dtype == "str" else spec.dtype
+        codecs = camera_codecs(camera_codec, camera_quality) if key == "camera" else \
+            dict(compressors=zstd_with_checksum())
         a = g.create_array(key, shape=value.shape, chunks=tuple(max(1, c) for c in chunks), dtype=dtype,
                            dimension_names=spec.dims, fill_value=None if spec.dtype == "str" else 0,
-                           compressors=zstd_with_checksum(), config={"write_empty_chunks": True})
+                           config={"write_empty_chunks": True}, **codecs)
         if value.size:
             a[...] = value
         a.attrs.update(array_attrs(spec))
@@ -167,10 +175,11 @@ def open_store(path: str | Path):
     attrs = meta.get("attributes") or {}
     if meta.get("node_type") != "group" or attrs.get("created_by") not in ("ogmkit", None):
         raise SchemaError(f"{path / 'zarr.json'}: not an ogmkit store")
-    if attrs.get("schema_version") != SCHEMA_VERSION:
+    if attrs.get("schema_version") not in READABLE_SCHEMA_VERSIONS:
         older = isinstance(attrs.get("schema_version"), int) and attrs["schema_version"] < SCHEMA_VERSION
         raise SchemaError(f"{path}: schema_version {attrs.get('schema_version')!r}, this ogmkit reads "
-                          f"{SCHEMA_VERSION}" + ("; rebuild it (older stores have no chunk manifests)" if older else ""))
+                          f"{' and '.join(map(str, READABLE_SCHEMA_VERSIONS))}"
+                          + ("; rebuild it (older stores have no chunk manifests)" if older else ""))
     if "grid" not in attrs:
         raise SchemaError(f"{path / 'zarr.json'}: root attribute 'grid' missing")
     try:
@@ -399,6 +408,17 @@ class SceneReader:
         idx = self.group["camera_index"][t]
         cams = self.group["camera"]
         return np.stack([cams[int(k), c] for c, k in enumerate(idx)])
+
+    def camera_offsets_s(self, t: int) -> np.ndarray:
+        """(camera,) float64 seconds from frame ``t`` to each of :meth:`camera_images`' images
+        (negative: the image is older). Near zero with 12 Hz cameras; up to about 0.25 s when
+        the store holds keyframe images only (2 Hz; the scene's notes say so)."""
+        if not self.modalities.get("camera"):
+            raise KeyError(f"scene {self.name} has no cameras")
+        idx = np.asarray(self.group["camera_index"][t])
+        cam_ts = np.asarray(self.group["camera_timestamp"][:])
+        own = cam_ts[idx, np.arange(idx.shape[0])]
+        return (own - int(self.group["timestamp"][t])) / 1e6
 
 
 __all__ = ["StoreLock", "StoreLocked", "create_or_open", "complete_scenes", "clean_partials", "write_scene",

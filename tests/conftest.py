@@ -14,6 +14,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 REAL_NUSCENES = SHARED_DATA / "nuscenes" / "scene-0523-keyframes"
+REAL_NUSCENES_CAMERAS = SHARED_DATA / "nuscenes" / "scene-0523-cameras"
 REAL_WAYMO_POSE = SHARED_DATA / "waymo-v2" / "vehicle_pose"
 
 

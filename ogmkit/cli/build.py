@@ -7,6 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from ..schema import DEFAULT_CAMERA_CODEC, DEFAULT_CAMERA_QUALITY
+
 app = typer.Typer(help="Build aligned OGM / camera / map sequences into a Zarr store.", no_args_is_help=True)
 
 
@@ -25,6 +27,18 @@ class ExecutorKind(str, Enum):
     dask = "dask"
 
 
+class CameraCodec(str, Enum):
+    jpeg = "jpeg"
+    webp = "webp"
+    avif = "avif"
+    png = "png"
+    zstd = "zstd"
+
+
+CAMERA_CODEC_HELP = ("How camera images are stored: jpeg, webp, avif (lossy, at --camera-quality), png or zstd "
+                     "(lossless; zstd: raw pixels). See docs/store.md, Camera images.")
+
+
 #: where a build looks when --dataroot is not given (the last: the devkit's own ``NuScenes(dataroot=)`` default)
 NUSCENES_ENV = "NUSCENES_DATAROOT"
 WAYMO_ENV = "WAYMO_DATAROOT"
@@ -37,7 +51,7 @@ def fail(message: str, code: int = 2):
     raise typer.Exit(code)
 
 
-def check_numbers(cells: int, resolution: float, workers: int) -> None:
+def check_numbers(cells: int, resolution: float, workers: int, camera_quality: int = DEFAULT_CAMERA_QUALITY) -> None:
     """Reject numeric options that cannot make a grid or a pool, before anything is opened or created."""
     import math
     if cells < 1:
@@ -46,6 +60,8 @@ def check_numbers(cells: int, resolution: float, workers: int) -> None:
         fail(f"--resolution must be a positive, finite cell size in metres, got {resolution}")
     if workers < 1:
         fail(f"--workers must be at least 1, got {workers}")
+    if not 1 <= camera_quality <= 100:
+        fail(f"--camera-quality must be 1-100, got {camera_quality}")
 
 
 def check_out(out: Path) -> None:
@@ -114,7 +130,9 @@ def resolve_waymo(dataroot: Optional[Path]) -> Path:
 
 def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optional[str], scenes: Optional[list[str]],
               cells: int, resolution: float, fusion: Fusion, ground: Ground, free_missing: bool, cameras: bool,
-              maps: bool, workers: int, executor: ExecutorKind, scheduler: Optional[str], overwrite: bool) -> None:
+              maps: bool, workers: int, executor: ExecutorKind, scheduler: Optional[str], overwrite: bool,
+              camera_codec: CameraCodec = CameraCodec(DEFAULT_CAMERA_CODEC),
+              camera_quality: int = DEFAULT_CAMERA_QUALITY) -> None:
     """Validate every option, then open the source, then build. Bad input is one ``error:`` line, exit 2."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -129,7 +147,8 @@ def run_build(kind: str, dataroot: Path, version: str, out: Path, split: Optiona
     console = Console(stderr=True)
     spec = SourceSpec(kind, str(dataroot), version)
     cfg = BuildConfig(grid_shape=(cells, cells), resolution_m=resolution, fusion=fusion.value, ground=ground.value,
-                      free_missing=free_missing, cameras=cameras, maps=maps)
+                      free_missing=free_missing, cameras=cameras, maps=maps, camera_codec=camera_codec.value,
+                      camera_quality=camera_quality)
     try:
         available = open_source(spec).scenes()
     except (SourceError, ImportError) as e:
@@ -219,6 +238,8 @@ def nuscenes(
     ground: Annotated[Ground, typer.Option(help="Ground segmentation method.")] = Ground.radial,
     free_missing: Annotated[bool, typer.Option(help="Directions without a return are free to the border.")] = False,
     cameras: Annotated[bool, typer.Option("--cameras/--no-cameras", help="Store the six cameras (224 x 224).")] = True,
+    camera_codec: Annotated[CameraCodec, typer.Option(help=CAMERA_CODEC_HELP)] = CameraCodec(DEFAULT_CAMERA_CODEC),
+    camera_quality: Annotated[int, typer.Option(help="Quality (1-100) of the lossy camera codecs.")] = DEFAULT_CAMERA_QUALITY,
     maps: Annotated[bool, typer.Option("--maps/--no-maps", help="Store the map raster.")] = True,
     workers: Annotated[int, typer.Option(help="Local worker processes (at least 1).")] = 1,
     executor: Annotated[ExecutorKind, typer.Option(help="local processes or a Dask cluster.")] = ExecutorKind.local,
@@ -226,11 +247,11 @@ def nuscenes(
     overwrite: Annotated[bool, typer.Option(help="Discard what the store holds and rebuild.")] = False,
 ):
     """Build a store from a nuScenes dataroot. Complete scenes are skipped: rerun to resume."""
-    check_numbers(cells, resolution, workers)
+    check_numbers(cells, resolution, workers, camera_quality)
     check_out(out)
     dataroot, version = resolve_nuscenes(dataroot, version)
     run_build("nuscenes", dataroot, version, out, split, scenes, cells, resolution, fusion, ground, free_missing,
-              cameras, maps, workers, executor, scheduler, overwrite)
+              cameras, maps, workers, executor, scheduler, overwrite, camera_codec, camera_quality)
 
 
 @app.command("waymo")
@@ -248,6 +269,8 @@ def waymo(
     ground: Annotated[Ground, typer.Option(help="Ground segmentation method.")] = Ground.radial,
     free_missing: Annotated[bool, typer.Option(help="Directions without a return are free to the border.")] = False,
     cameras: Annotated[bool, typer.Option("--cameras/--no-cameras", help="Store the five cameras (224 x 224).")] = True,
+    camera_codec: Annotated[CameraCodec, typer.Option(help=CAMERA_CODEC_HELP)] = CameraCodec(DEFAULT_CAMERA_CODEC),
+    camera_quality: Annotated[int, typer.Option(help="Quality (1-100) of the lossy camera codecs.")] = DEFAULT_CAMERA_QUALITY,
     maps: Annotated[bool, typer.Option("--maps/--no-maps", help="Store map rasters where the data has them.")] = True,
     workers: Annotated[int, typer.Option(help="Local worker processes (at least 1).")] = 1,
     executor: Annotated[ExecutorKind, typer.Option(help="local processes or a Dask cluster.")] = ExecutorKind.local,
@@ -255,8 +278,8 @@ def waymo(
     overwrite: Annotated[bool, typer.Option(help="Discard what the store holds and rebuild.")] = False,
 ):
     """Build a store from Waymo Open Dataset v2 Parquet (pyarrow only). Scenes are segments."""
-    check_numbers(cells, resolution, workers)
+    check_numbers(cells, resolution, workers, camera_quality)
     check_out(out)
     dataroot = resolve_waymo(dataroot)
     run_build("waymo", dataroot, split, out, scene_list, segments, cells, resolution, fusion, ground, free_missing,
-              cameras, maps, workers, executor, scheduler, overwrite)
+              cameras, maps, workers, executor, scheduler, overwrite, camera_codec, camera_quality)

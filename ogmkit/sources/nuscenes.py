@@ -57,6 +57,7 @@ class NuScenesSource:
         self.spec = spec
         self.root = Path(spec.dataroot)
         self._map_cache = {}
+        self._camera_cache = {}
 
     def __getstate__(self):
         # The tables are re-read in the receiving process (large to ship, quick to read).
@@ -133,11 +134,9 @@ class NuScenesSource:
         chain, notes = self._lidar_records(scene)
         ts = np.array([sd["timestamp"] for sd in chain])
         rate = float(1e6 / np.median(np.diff(ts))) if len(ts) > 1 else 0.0
-        cams = []
-        first = self.tables.get("sample", self._scene(scene)["first_sample_token"])
-        for ch in CAMERA_CHANNELS:
-            if ch in first["data"]:
-                cams.append(ch)
+        chains, cam_notes = self._camera_chains(scene)
+        cams = list(chains)
+        notes += cam_notes
         loc = self.location(scene)
         has_map = (self.root / "maps" / "expansion" / f"{loc}.json").exists()
         if not has_map:
@@ -177,11 +176,37 @@ class NuScenesSource:
             map_file=str(map_file) if info.has_map else None)
 
     # ----------------------------------------------------------------- cameras
+    def _camera_chains(self, scene: str) -> tuple[dict[str, list[dict]], list[str]]:
+        """Each camera channel's sample_data in time order, and notes. A channel none of whose
+        sweep images exist (the keyframes-only download) keeps its keyframe images, at about 2 Hz;
+        a channel with only some sweep images missing keeps them all and fails on the first missing."""
+        if scene in self._camera_cache:
+            return self._camera_cache[scene]
+        first = self.tables.get("sample", self._scene(scene)["first_sample_token"])
+        chains, keyframes_only = {}, []
+        for ch in CAMERA_CHANNELS:
+            if ch not in first["data"]:
+                continue
+            chain = self._chain(scene, ch)
+            sweeps = [sd for sd in chain if not sd["is_key_frame"]]
+            if sweeps and not any(os.path.exists(self.root / sd["filename"]) for sd in sweeps):
+                chain = [sd for sd in chain if sd["is_key_frame"]]
+                keyframes_only.append(ch)
+            chains[ch] = chain
+        notes = []
+        if keyframes_only:
+            ts = np.array([sd["timestamp"] for sd in chains[keyframes_only[0]]])
+            rate = f"{1e6 / np.median(np.diff(ts)):.1f} Hz" if len(ts) > 1 else "one image"
+            notes.append(f"no camera files under sweeps/ for {', '.join(keyframes_only)}: cameras from keyframe "
+                         f"images only ({rate}); each frame gets the nearest image in time")
+        self._camera_cache[scene] = chains, notes
+        return chains, notes
+
     def camera_records(self, scene: str) -> dict[str, list[CameraRecord]]:
         out = {}
-        for ch in self.scene_info(scene).camera_channels:
+        for ch, chain in self._camera_chains(scene)[0].items():
             recs = []
-            for sd in self._chain(scene, ch):
+            for sd in chain:
                 cs = self.tables.get("calibrated_sensor", sd["calibrated_sensor_token"])
                 recs.append(CameraRecord(channel=ch, timestamp_us=int(sd["timestamp"]),
                                          path=str(self.root / sd["filename"]),
