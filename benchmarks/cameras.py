@@ -95,12 +95,12 @@ def _rate(fn, items, repeats: int) -> tuple[float, list]:
     return len(items) / best, out
 
 
-def dinov2_embedder(weights: Path | None):
+def dinov2_embedder(weights: Path | None, preset: str = "vits14"):
     import torch
 
     from lopr_models.models.dinov2 import DINOv2, DINOv2Config, load_dinov2, normalize_images
     torch.manual_seed(0)
-    model = DINOv2(DINOv2Config.vits14()).eval()
+    model = DINOv2(DINOv2Config.preset(preset)).eval()
     if weights is not None:
         load_dinov2(weights, model)
 
@@ -140,6 +140,7 @@ def main(argv=None) -> None:
     p.add_argument("--json", action="store_true")
     p.add_argument("--real", type=Path, default=REAL, help="a nuScenes dataroot with samples/CAM_* JPEGs")
     p.add_argument("--dinov2-weights", type=Path, help="a local DINOv2 ViT-S/14 weights file (else random init)")
+    p.add_argument("--dinov2-preset", default="vits14", help="vits14 (the figure), or tiny (a smoke run)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cases", help="only these, e.g. jpeg:90,zstd:0")
     p.add_argument("--max-images", type=int, default=0, help="at most this many images per set (0: all)")
@@ -155,10 +156,11 @@ def main(argv=None) -> None:
             sets = {k: v[:a.max_images] for k, v in sets.items()}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    embed = dinov2_embedder(a.dinov2_weights)
+    embed = dinov2_embedder(a.dinov2_weights, a.dinov2_preset)
     res = {"images": {k: len(v) for k, v in sets.items()},
            "real_images_from": str(a.real) if len(sets["real"]) else f"absent ({a.real})",
            "dinov2_weights": str(a.dinov2_weights) if a.dinov2_weights else "random init (no weights file given)",
+           "dinov2_preset": a.dinov2_preset,
            "default_codec": f"{DEFAULT_CAMERA_CODEC}_q{DEFAULT_CAMERA_QUALITY}"}
     for name, images in sets.items():
         if not len(images):

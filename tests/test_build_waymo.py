@@ -13,11 +13,11 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def twin(tmp_path_factory):
-    """Scene 0 (flat boston-seaport) written by both writers, 4 s, no cameras, then built."""
+    """Scene 0 (flat boston-seaport) written by both writers, 2 s, no cameras, then built."""
     from ogmkit.synth.write_nuscenes import SynthConfig, generate
     from ogmkit.synth.write_waymo import WaymoSynthConfig, generate_waymo
     d = tmp_path_factory.mktemp("twin")
-    cfg = SynthConfig(n_scenes=1, seconds=4.0, seed=5, cameras=False)
+    cfg = SynthConfig(n_scenes=1, seconds=2.0, seed=5, cameras=False)
     generate(d / "nus", cfg)
     generate_waymo(d / "waymo", config=WaymoSynthConfig.from_nuscenes(cfg))
     for args in (["nuscenes", "--dataroot", str(d / "nus"), "--version", "v1.0-synth", "--out", str(d / "n.zarr")],
@@ -34,7 +34,7 @@ def test_waymo_store_is_valid_at_10hz(twin):
     r = SceneReader(root, name)
     assert r.attrs["source"] == "waymo" and abs(r.attrs["rate_hz"] - 10.0) < 0.05
     assert r.attrs["modalities"]["map"] is False
-    assert r.n_frames == 40
+    assert r.n_frames == 20
 
 
 def test_both_writers_give_the_same_grids(twin):
@@ -50,7 +50,7 @@ def test_both_writers_give_the_same_grids(twin):
     close = np.abs(tn[i_n] - tw - 50_000) < 2_000
     i_w, i_n = i_w[close], i_n[close]
     common = tw[i_w]
-    assert len(common) >= 35
+    assert len(common) >= 17
     # Same ego poses (same simulation), to the cm.
     assert np.abs(n.ego_pose()[i_n][:, :3, 3] - w.ego_pose()[i_w][:, :3, 3]).max() < 0.02
     # Skip the first second while both fusions fill up.

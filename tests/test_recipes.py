@@ -72,6 +72,15 @@ def test_conditioning_ablation_tiny_reuses_the_lopr_recipes_vaegan(lopr_recipe_r
     assert stage2["freeze_conditioning"] and stage2["init_conditioning"] == str(out / "cameras_det" / "run")
 
 
+def test_ego_warp_recipe_tiny_reuses_the_lopr_recipes_store_and_model(lopr_recipe_run, synth_store, tmp_path):
+    out = tmp_path / "warps"
+    summary = run_recipe(REPO / "recipes" / "ego_warp_baselines.json", out, size="tiny",
+                         stores={"store": synth_store}, reuse={"lopr_vs_fixed_frame": str(lopr_recipe_run)},
+                         jobs=0, say=lambda m: None)
+    assert summary["stages"]["lopr"]["kind"] == "reused"
+    _check_report(out, {"fixed_frame", "ego_warp_cv", "ego_warp_plan", "lopr"})
+
+
 def test_synthetic_store_stage_and_recipe_errors(tmp_path):
     r = tmp_path / "r.json"
     r.write_text(json.dumps({"documents": [], "stages": {"store": {
@@ -94,7 +103,8 @@ def test_synthetic_store_stage_and_recipe_errors(tmp_path):
 
 
 @pytest.mark.parametrize("name", [p.stem for p in RECIPES if p.stem not in ("lopr_vs_fixed_frame",
-                                                                             "conditioning_ablation")])
+                                                                             "conditioning_ablation",
+                                                                             "ego_warp_baselines")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}

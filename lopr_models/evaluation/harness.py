@@ -172,7 +172,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
                            weights=getattr(model, "weights_used", "raw" if src != "registry" else "init"))
                for label, src, model in loaded]
     gif_dir = Path(out) / "gifs" if (out is not None and gifs > 0) else None
-    speed_input = None
+    speed_input, speed_h, speed_cond = None, 0, {}
     grid = None
     evaluated = False
     for h in horizons:
@@ -201,8 +201,10 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         for batch in _batches(ds, idx, batch_size, workers):
             ogm = batch["ogm"]
             obs, target = ogm[:, :observed], ogm[:, observed:].numpy()
-            if speed_input is None:
-                speed_input = obs[:1].clone()
+            if speed_input is None or h > speed_h:            # the longest window: every model can forecast from it
+                speed_input, speed_h = obs[:1].clone(), h
+                speed_cond = {k: v[:1] for k, v in batch.items()
+                              if k in CONDITIONING_KEYS and isinstance(v, torch.Tensor)}
             B = obs.shape[0]
             for mi, (label, _, model) in enumerate(loaded):
                 cond = {k: (batch[k].to(device) if isinstance(batch[k], torch.Tensor) else batch[k])
@@ -269,10 +271,12 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
             say(f"  {label}: IS_recon {r.is_recon:.3f} ± {r.is_recon_sem:.3f} over {rec['n_frames']} frames")
     # All timings first, then all memory figures (the memory probe changes glibc's mmap threshold).
     for (label, _, model), r in zip(loaded, results):
-        s = measure_speed(model, speed_input, horizon=speed_horizon, runs=speed_runs)
+        cond = {k: v for k, v in speed_cond.items() if k in model.conditioning_keys}
+        s = measure_speed(model, speed_input, horizon=speed_horizon, runs=speed_runs, conditioning=cond)
         r.hz, r.seconds_per_prediction = s["hz"], s["seconds"]
     for (label, _, model), r in zip(loaded, results):
-        s = measure_memory(model, speed_input, horizon=speed_horizon)
+        cond = {k: v for k, v in speed_cond.items() if k in model.conditioning_keys}
+        s = measure_memory(model, speed_input, horizon=speed_horizon, conditioning=cond)
         r.memory_mb, r.memory_kind = s["memory_mb"], s["memory_kind"]
         say(f"  {label}: {r.hz:.1f} Hz, {r.memory_mb:.1f} MB")
     return results

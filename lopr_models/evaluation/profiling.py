@@ -82,25 +82,32 @@ def _prepare(model, observed: torch.Tensor):
     return device, x, cuda, g
 
 
+def _on(conditioning: dict | None, device) -> dict | None:
+    if not conditioning:
+        return None
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in conditioning.items()}
+
+
 def measure_speed(model, observed: torch.Tensor, horizon: int = 15, runs: int = 10, warmup: int = 2,
-                  warmup_s: float = 1.0) -> dict:
+                  warmup_s: float = 1.0, conditioning: dict | None = None) -> dict:
     """Hz of one ``horizon``-frame, one-sample prediction of ``observed`` (1, T_O, H, W) on the model's
     device: 1 / median of ``runs`` timed runs after a warm-up of at least ``warmup`` runs *and*
     ``warmup_s`` seconds (on a loaded CPU torch's thread pool needs a moment to settle: the first
-    dozen calls of a sub-millisecond model can take 50 ms each). Returns dict(hz, seconds, runs,
-    warmup_runs)."""
+    dozen calls of a sub-millisecond model can take 50 ms each). ``conditioning``: the inputs of one
+    window for models that need them (batch 1). Returns dict(hz, seconds, runs, warmup_runs)."""
     device, x, cuda, g = _prepare(model, observed)
+    cond = _on(conditioning, device)
     with torch.inference_mode():
         n_warm, t0 = 0, time.perf_counter()
         while n_warm < max(0, warmup) or (time.perf_counter() - t0 < warmup_s and n_warm < 100_000):
-            model.predict(x, horizon, 1, generator=g)
+            model.predict(x, horizon, 1, conditioning=cond, generator=g)
             if cuda:
                 torch.cuda.synchronize(device)
             n_warm += 1
         times = []
         for _ in range(max(1, runs)):
             t0 = time.perf_counter()
-            model.predict(x, horizon, 1, generator=g)
+            model.predict(x, horizon, 1, conditioning=cond, generator=g)
             if cuda:
                 torch.cuda.synchronize(device)
             times.append(time.perf_counter() - t0)
@@ -108,17 +115,19 @@ def measure_speed(model, observed: torch.Tensor, horizon: int = 15, runs: int = 
     return dict(hz=1.0 / sec if sec > 0 else math.inf, seconds=sec, runs=len(times), warmup_runs=n_warm)
 
 
-def measure_memory(model, observed: torch.Tensor, horizon: int = 15, warmup: int = 1) -> dict:
+def measure_memory(model, observed: torch.Tensor, horizon: int = 15, warmup: int = 1,
+                   conditioning: dict | None = None) -> dict:
     """Peak memory (MiB) of one ``horizon``-frame, one-sample prediction at batch 1, after warm-up;
     see the module docstring. Returns dict(memory_mb, memory_kind)."""
     device, x, cuda, g = _prepare(model, observed)
+    cond = _on(conditioning, device)
     with torch.inference_mode():
         for _ in range(max(0, warmup)):
-            model.predict(x, horizon, 1, generator=g)
+            model.predict(x, horizon, 1, conditioning=cond, generator=g)
         if cuda:
             torch.cuda.synchronize(device)
             torch.cuda.reset_peak_memory_stats(device)
-            out = model.predict(x, horizon, 1, generator=g)
+            out = model.predict(x, horizon, 1, conditioning=cond, generator=g)
             torch.cuda.synchronize(device)
             mem = torch.cuda.max_memory_allocated(device)
             del out
@@ -126,7 +135,7 @@ def measure_memory(model, observed: torch.Tensor, horizon: int = 15, warmup: int
                         memory_kind="torch.cuda.max_memory_allocated (weights, input, activations, output)")
         static = sum(t.numel() * t.element_size() for t in list(model.parameters()) + list(model.buffers()))
         static += x.numel() * x.element_size()
-        growth = _cpu_peak_growth(lambda: model.predict(x, horizon, 1, generator=g))
+        growth = _cpu_peak_growth(lambda: model.predict(x, horizon, 1, conditioning=cond, generator=g))
         if growth is None:
             return dict(memory_mb=math.nan, memory_kind="not measurable here (needs Linux /proc/self/clear_refs)")
         return dict(memory_mb=(static + growth) / 2**20,

@@ -1,0 +1,115 @@
+"""The ego-motion warp baselines: exact on maps moved by a known ego motion, deterministic, any horizon."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lopr_models import create_model, list_models
+from lopr_models.models.ego_warp import warp_last_frame
+
+RES = 1.0 / 3.0
+H = W = 32
+
+
+def pose(x: float, y: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+    m = np.eye(4)
+    m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    m[:2, 3] = x, y
+    return m
+
+
+def world_scene(rng) -> np.ndarray:
+    """A large world grid (cells of RES) the ego drives through; returns (WORLD, WORLD) probabilities."""
+    return rng.uniform(0.0, 1.0, size=(200, 200)).astype(np.float32)
+
+
+def ego_view(world: np.ndarray, ego_row: int, ego_col: int) -> np.ndarray:
+    """The H x W ego grid when the ego's cell is at (ego_row, ego_col) of the world grid (no rotation):
+    row 0 of the ego grid is the far-forward edge, as in ogmkit (x forward = decreasing row)."""
+    return world[ego_row - H // 2: ego_row + H // 2, ego_col - W // 2: ego_col + W // 2].copy()
+
+
+def _window(rows_per_frame: list[int], t_obs: int):
+    """A drive forward (world rows decreasing) by a known number of cells per frame: the observed
+    grids, every frame's ego pose in the last observed frame, and the true future grids."""
+    world = world_scene(np.random.default_rng(0))
+    pos = np.cumsum([0] + rows_per_frame)           # cells driven so far, frame by frame
+    grids = [ego_view(world, 150 - int(p), 100) for p in pos]
+    x = pos * RES                                   # metres forward, world frame
+    last = x[t_obs - 1]
+    poses = np.stack([pose(xi - last) for xi in x])  # in the last observed ego frame
+    return (torch.tensor(np.stack(grids[:t_obs]))[None], torch.tensor(poses)[None],
+            np.stack(grids[t_obs:]))
+
+
+def _entered(k_rows: int) -> np.ndarray:
+    """Cells that came into view after driving ``k_rows`` cells forward: the top rows."""
+    m = np.zeros((H, W), bool)
+    m[:k_rows] = True
+    return m
+
+
+def test_both_warps_are_registered_and_have_no_parameters():
+    assert {"ego_warp_cv", "ego_warp_plan"} <= set(list_models())
+    for name in ("ego_warp_cv", "ego_warp_plan"):
+        m = create_model(name)
+        assert sum(p.numel() for p in m.parameters()) == 0 and m.conditioning_keys == ("pose",)
+        assert not m.is_stochastic
+
+
+def test_constant_velocity_is_exact_on_a_map_moved_by_the_ego_except_where_cells_enter():
+    observed, poses, truth = _window([3] * 9, t_obs=5)           # 1 m per frame, 5 observed + 5 future
+    out = create_model("ego_warp_cv").predict(observed.float(), horizon=5, num_samples=2,
+                                              conditioning={"pose": poses})
+    assert out.shape == (1, 2, 5, H, W) and torch.equal(out[:, 0], out[:, 1])
+    for k in range(5):
+        entered = _entered(3 * (k + 1))
+        np.testing.assert_array_equal(out[0, 0, k].numpy()[~entered], truth[k][~entered])
+        assert np.all(out[0, 0, k].numpy()[entered] == 0.5)
+
+
+def test_the_planned_warp_follows_an_uneven_trajectory_the_constant_velocity_cannot():
+    steps = [3, 3, 3, 3, 1, 4, 2, 5, 3]                          # speed changes after the observed frames
+    observed, poses, truth = _window(steps, t_obs=5)
+    plan = create_model("ego_warp_plan").predict(observed.float(), 5, conditioning={"pose": poses})[0, 0]
+    cv = create_model("ego_warp_cv").predict(observed.float(), 5, conditioning={"pose": poses})[0, 0]
+    driven = np.cumsum(steps[4:])
+    for k in range(5):
+        entered = _entered(int(driven[k]))
+        np.testing.assert_array_equal(plan[k].numpy()[~entered], truth[k][~entered])
+    assert not torch.equal(plan, cv)
+
+
+def test_a_quarter_turn_is_exact():
+    rng = np.random.default_rng(1)
+    last = torch.tensor(rng.uniform(size=(1, H, W)).astype(np.float32))
+    turn = torch.tensor([[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)[:, None]
+    out = warp_last_frame(last, turn, RES)                      # the future frame yawed +90 deg (left)
+    # a 90 deg yaw of a centred even grid maps cells onto cells: the grid rotates by a quarter
+    np.testing.assert_array_equal(out[0, 0].numpy(), np.rot90(last[0].numpy(), k=-1))
+
+
+def test_rollout_to_30_deterministic_and_clear_errors():
+    observed, poses, _ = _window([3] * 34, t_obs=5)
+    m = create_model("ego_warp_cv")
+    a = m.predict(observed.float(), 30, conditioning={"pose": poses[:, :5]})
+    b = m.predict(observed.float(), 30, conditioning={"pose": poses[:, :5]})
+    assert a.shape == (1, 1, 30, H, W) and torch.equal(a, b)
+    assert float(a[0, 0, -1].eq(0.5).float().mean()) == 1.0            # 30 m forward: all new ground
+    with pytest.raises(ValueError, match="needs conditioning\\['pose'\\]"):
+        m.predict(observed.float(), 5)
+    with pytest.raises(ValueError, match="needs the poses of 5 observed \\+ 30 future frames"):
+        create_model("ego_warp_plan").predict(observed.float(), 30, conditioning={"pose": poses[:, :10]})
+
+
+def test_the_evaluation_harness_feeds_the_warps_their_poses(synth_store):
+    from lopr_models.evaluation import evaluate
+    models = [(n, create_model(n)) for n in ("fixed_frame", "ego_warp_cv", "ego_warp_plan")]
+    res = evaluate(synth_store, None, models, horizons=(15,), samples=1, max_sequences=2, batch_size=2,
+                   speed_runs=1, recon_frames=None)
+    assert [r.horizons[15].n_sequences for r in res] == [2, 2, 2]
+    scores = [r.horizons[15].is_mean for r in res]
+    assert all(np.isfinite(scores)) and scores[1] != scores[0]        # the warp moves the grid
