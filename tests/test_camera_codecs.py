@@ -123,3 +123,19 @@ def test_a_keyframes_only_download_keeps_its_real_photographs(tmp_path):
     assert images.shape == (6, 3, 224, 224) and images.std() > 20            # photographs, not blank
     offsets = r.camera_offsets_s(4)
     assert offsets.shape == (6,) and np.all(np.abs(offsets) < 0.1)           # keyframe LiDAR and cameras agree
+
+
+def test_a_schema_2_store_is_still_read_but_not_resumed_into(raw_store, spec, tmp_path):
+    """Schema 2 = raw-pixel cameras: readable as before; writing version-3 scenes into it is refused."""
+    import shutil
+
+    from ogmkit.schema import SchemaError
+    store = tmp_path / "v2.zarr"
+    shutil.copytree(raw_store, store)
+    meta = json.loads((store / "zarr.json").read_text())
+    meta["attributes"]["schema_version"] = 2
+    (store / "zarr.json").write_text(json.dumps(meta))
+    assert validate_store(store) == []
+    np.testing.assert_array_equal(_cameras(store), _cameras(raw_store))
+    with pytest.raises(SchemaError, match="schema_version 2 != 3"):
+        build_store(spec, store, BuildConfig(), scenes=[SCENE])
