@@ -61,11 +61,15 @@ def test_lopr_recipe_tiny_runs_resumes_and_publishes(lopr_recipe_run, synth_stor
     assert "| lopr | train_lopr |" in (md := (out / "results.md").read_text()) and "the last of 2 attempts" in md
 
 
+def _tiny_reusing_the_lopr_recipe(name: str, out: Path, lopr_recipe_run: Path, store: Path) -> dict:
+    """Recipe ``name`` at its tiny size on ``store``, taking the LOPR recipe's stages from its tiny run."""
+    return run_recipe(REPO / "recipes" / f"{name}.json", out, size="tiny", stores={"store": store},
+                      reuse={"lopr_vs_fixed_frame": str(lopr_recipe_run)}, jobs=0, say=lambda m: None)
+
+
 def test_conditioning_ablation_tiny_reuses_the_lopr_recipes_vaegan(lopr_recipe_run, synth_store, tmp_path):
     out = tmp_path / "ablation"
-    summary = run_recipe(REPO / "recipes" / "conditioning_ablation.json", out, size="tiny",
-                         stores={"store": synth_store}, reuse={"lopr_vs_fixed_frame": str(lopr_recipe_run)},
-                         jobs=0, say=lambda m: None)
+    summary = _tiny_reusing_the_lopr_recipe("conditioning_ablation", out, lopr_recipe_run, synth_store)
     assert summary["stages"]["vaegan"]["kind"] == "reused"
     _check_report(out, {"lopr", "+trajectory", "+maps", "+cameras", "+trajectory +maps +cameras", "fixed_frame"})
     stage2 = json.loads((out / "cameras" / "config.json").read_text())["train"]
@@ -74,9 +78,7 @@ def test_conditioning_ablation_tiny_reuses_the_lopr_recipes_vaegan(lopr_recipe_r
 
 def test_ego_warp_recipe_tiny_reuses_the_lopr_recipes_store_and_model(lopr_recipe_run, synth_store, tmp_path):
     out = tmp_path / "warps"
-    summary = run_recipe(REPO / "recipes" / "ego_warp_baselines.json", out, size="tiny",
-                         stores={"store": synth_store}, reuse={"lopr_vs_fixed_frame": str(lopr_recipe_run)},
-                         jobs=0, say=lambda m: None)
+    summary = _tiny_reusing_the_lopr_recipe("ego_warp_baselines", out, lopr_recipe_run, synth_store)
     assert summary["stages"]["lopr"]["kind"] == "reused"
     _check_report(out, {"fixed_frame", "ego_warp_cv", "ego_warp_plan", "lopr"})
 
