@@ -144,14 +144,16 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cases", help="only these, e.g. jpeg:90,zstd:0")
     p.add_argument("--max-images", type=int, default=0, help="at most this many images per set (0: all)")
-    p.add_argument("--synthetic-seconds", type=float, default=2.0, help="length of the synthetic scene")
+    p.add_argument("--synthetic-seconds", type=float, default=2.0,
+                   help="length of the synthetic scene (0: no synthetic images)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     cases = [(c.split(":")[0], int(c.split(":")[1])) for c in a.cases.split(",")] if a.cases else CASES
     tmp = Path(tempfile.mkdtemp())
     try:
         sets = {"real": load_images(a.real) if a.real.exists() else np.zeros((0, 3, SIZE, SIZE), np.uint8),
-                "synthetic": synthetic_images(tmp, a.synthetic_seconds)}
+                "synthetic": synthetic_images(tmp, a.synthetic_seconds) if a.synthetic_seconds > 0
+                else np.zeros((0, 3, SIZE, SIZE), np.uint8)}
         if a.max_images:
             sets = {k: v[:a.max_images] for k, v in sets.items()}
     finally:
