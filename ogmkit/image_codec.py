@@ -20,15 +20,17 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
+from zarr.abc.codec import ArrayBytesCodec
+from zarr.core.common import parse_named_configuration
+from zarr.registry import register_codec
+
+from .schema import CAMERA_CODECS
 
 __all__ = ["ImageCodec", "CAMERA_CODECS", "camera_codecs", "encode_image", "decode_image_bytes"]
 
 CODEC_NAME = "ogmkit.image"
 _MAGIC = b"OGMI"
 _PIL_FORMAT = {"jpeg": "JPEG", "webp": "WEBP", "avif": "AVIF", "png": "PNG"}
-#: the build's camera codecs: ``zstd`` is lossless raw pixels (the default before lossy images)
-CAMERA_CODECS = ("zstd", "png", "jpeg", "webp", "avif")
-LOSSLESS = ("zstd", "png")
 
 
 def encode_image(img: np.ndarray, fmt: str, quality: int) -> bytes:
@@ -58,78 +60,63 @@ def decode_image_bytes(data: bytes, shape: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(arr, -1, 0))
 
 
-def _zarr_codec_class():
-    from zarr.abc.codec import ArrayBytesCodec
-    from zarr.core.common import parse_named_configuration
+@dataclass(frozen=True)
+class ImageCodec(ArrayBytesCodec):
+    """Zarr v3 array -> bytes codec: each ``(3, H, W)`` image of a uint8 chunk as an image file."""
 
-    @dataclass(frozen=True)
-    class _ImageCodec(ArrayBytesCodec):
-        """Zarr v3 array -> bytes codec: each ``(3, H, W)`` image of a uint8 chunk as an image file."""
+    is_fixed_size = False
+    format: str = "jpeg"
+    quality: int = 90
 
-        is_fixed_size = False
-        format: str = "jpeg"
-        quality: int = 90
+    def __post_init__(self):
+        if self.format not in _PIL_FORMAT:
+            raise ValueError(f"image codec format {self.format!r}: not one of {', '.join(_PIL_FORMAT)}")
+        if not 1 <= int(self.quality) <= 100:
+            raise ValueError(f"image codec quality must be 1-100, got {self.quality}")
 
-        def __post_init__(self):
-            if self.format not in _PIL_FORMAT:
-                raise ValueError(f"image codec format {self.format!r}: not one of {', '.join(_PIL_FORMAT)}")
-            if not 1 <= int(self.quality) <= 100:
-                raise ValueError(f"image codec quality must be 1-100, got {self.quality}")
+    @classmethod
+    def from_dict(cls, data):
+        _, config = parse_named_configuration(data, CODEC_NAME)
+        return cls(**config)
 
-        @classmethod
-        def from_dict(cls, data):
-            _, config = parse_named_configuration(data, CODEC_NAME)
-            return cls(**config)
+    def to_dict(self):
+        return {"name": CODEC_NAME, "configuration": {"format": self.format, "quality": int(self.quality)}}
 
-        def to_dict(self):
-            return {"name": CODEC_NAME, "configuration": {"format": self.format, "quality": int(self.quality)}}
+    def validate(self, *, shape, dtype, chunk_grid):
+        if np.dtype(dtype.to_native_dtype()) != np.uint8 or len(shape) < 3 or shape[-3] != 3:
+            raise ValueError(f"{CODEC_NAME} needs a uint8 array of (..., 3, H, W) images, got {shape}")
 
-        def validate(self, *, shape, dtype, chunk_grid):
-            if np.dtype(dtype.to_native_dtype()) != np.uint8 or len(shape) < 3 or shape[-3] != 3:
-                raise ValueError(f"{CODEC_NAME} needs a uint8 array of (..., 3, H, W) images, got {shape}")
+    async def _encode_single(self, chunk_array, chunk_spec):
+        a = np.asarray(chunk_array.as_numpy_array())
+        images = a.reshape(-1, *a.shape[-3:])
+        blobs = [encode_image(img, self.format, self.quality) for img in images]
+        head = _MAGIC + struct.pack(f"<I{len(blobs)}I", len(blobs), *(len(b) for b in blobs))
+        return chunk_spec.prototype.buffer.from_bytes(head + b"".join(blobs))
 
-        async def _encode_single(self, chunk_array, chunk_spec):
-            a = np.asarray(chunk_array.as_numpy_array())
-            images = a.reshape(-1, *a.shape[-3:])
-            blobs = [encode_image(img, self.format, self.quality) for img in images]
-            head = _MAGIC + struct.pack(f"<I{len(blobs)}I", len(blobs), *(len(b) for b in blobs))
-            return chunk_spec.prototype.buffer.from_bytes(head + b"".join(blobs))
+    async def _decode_single(self, chunk_bytes, chunk_spec):
+        data = chunk_bytes.to_bytes()
+        shape = tuple(chunk_spec.shape)
+        n_expected = int(np.prod(shape[:-3]))
+        if data[:4] != _MAGIC:
+            raise ValueError(f"{CODEC_NAME}: chunk does not start with the codec's header")
+        (n,) = struct.unpack_from("<I", data, 4)
+        if n != n_expected:
+            raise ValueError(f"{CODEC_NAME}: chunk holds {n} images, the array expects {n_expected}")
+        lengths = struct.unpack_from(f"<{n}I", data, 8)
+        out = np.empty((n, *shape[-3:]), np.uint8)
+        pos = 8 + 4 * n
+        for i, length in enumerate(lengths):
+            out[i] = decode_image_bytes(data[pos:pos + length], shape[-2:])
+            pos += length
+        if pos != len(data):
+            raise ValueError(f"{CODEC_NAME}: chunk has {len(data) - pos} bytes after its images")
+        return chunk_spec.prototype.nd_buffer.from_numpy_array(out.reshape(shape))
 
-        async def _decode_single(self, chunk_bytes, chunk_spec):
-            data = chunk_bytes.to_bytes()
-            shape = tuple(chunk_spec.shape)
-            n_expected = int(np.prod(shape[:-3]))
-            if data[:4] != _MAGIC:
-                raise ValueError(f"{CODEC_NAME}: chunk does not start with the codec's header")
-            (n,) = struct.unpack_from("<I", data, 4)
-            if n != n_expected:
-                raise ValueError(f"{CODEC_NAME}: chunk holds {n} images, the array expects {n_expected}")
-            lengths = struct.unpack_from(f"<{n}I", data, 8)
-            out = np.empty((n, *shape[-3:]), np.uint8)
-            pos = 8 + 4 * n
-            for i, length in enumerate(lengths):
-                out[i] = decode_image_bytes(data[pos:pos + length], shape[-2:])
-                pos += length
-            if pos != len(data):
-                raise ValueError(f"{CODEC_NAME}: chunk has {len(data) - pos} bytes after its images")
-            return chunk_spec.prototype.nd_buffer.from_numpy_array(out.reshape(shape))
-
-        def compute_encoded_size(self, input_byte_length, chunk_spec):
-            raise NotImplementedError("image sizes depend on the pixels")
-
-    _ImageCodec.__name__ = _ImageCodec.__qualname__ = "ImageCodec"
-    return _ImageCodec
+    def compute_encoded_size(self, input_byte_length, chunk_spec):
+        raise NotImplementedError("image sizes depend on the pixels")
 
 
-ImageCodec = _zarr_codec_class()
-
-
-def _register() -> None:
-    from zarr.registry import register_codec
-    register_codec(CODEC_NAME, ImageCodec)
-
-
-_register()
+register_codec(CODEC_NAME, ImageCodec)
 
 
 def camera_codecs(codec: str, quality: int) -> dict:

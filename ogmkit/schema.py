@@ -40,6 +40,7 @@ import numpy as np
 SCHEMA_VERSION = 3
 READABLE_SCHEMA_VERSIONS = (2, 3)   #: a version-2 store is a version-3 store whose cameras are raw pixels
 #: how the build stores camera images by default (``BuildConfig.camera_codec``; docs/store.md, "Camera images")
+CAMERA_CODECS = ("zstd", "png", "jpeg", "webp", "avif")   #: zstd: raw pixels (lossless), png lossless, the rest lossy
 DEFAULT_CAMERA_CODEC = "jpeg"
 DEFAULT_CAMERA_QUALITY = 90
 

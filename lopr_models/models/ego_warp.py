@@ -60,23 +60,16 @@ def planar(pose: Tensor) -> Tensor:
     return out
 
 
-def _cell_matrices(h: int, w: int, res: float, offset: tuple, dtype, device) -> tuple[Tensor, Tensor]:
-    """ogmkit's ``cell_from_ego`` and ``ego_from_cell`` (``ogmkit/grid.py``) for an ``h x w`` grid."""
-    x_max = h * res / 2.0 - offset[0]
-    y_max = w * res / 2.0 - offset[1]
-    cell_from_ego = torch.tensor([[-1 / res, 0, x_max / res - 0.5], [0, -1 / res, y_max / res - 0.5], [0, 0, 1]],
-                                 dtype=dtype, device=device)
-    ego_from_cell = torch.tensor([[-res, 0, x_max - 0.5 * res], [0, -res, y_max - 0.5 * res], [0, 0, 1]],
-                                 dtype=dtype, device=device)
-    return cell_from_ego, ego_from_cell
-
-
 def warp_last_frame(last: Tensor, last_from_future: Tensor, res: float, offset: tuple = (0.0, 0.0),
                     unknown: float = 0.5) -> Tensor:
     """``last`` ``(B, H, W)`` seen from each future ego frame: ``last_from_future`` ``(B, F, 3, 3)``
     planar poses of the future frames in the last frame. Returns ``(B, F, H, W)``, nearest cell."""
+    from ogmkit.grid import GridSpec             # the one grid convention (ogmkit/grid.py)
+
     b, h, w = last.shape
-    cell_from_ego, ego_from_cell = _cell_matrices(h, w, res, offset, torch.float64, last.device)
+    grid = GridSpec(shape=(h, w), resolution_m=res, ego_offset_m=tuple(offset))
+    cell_from_ego = torch.tensor(grid.cell_from_ego, dtype=torch.float64, device=last.device)
+    ego_from_cell = torch.tensor(grid.ego_from_cell, dtype=torch.float64, device=last.device)
     rows, cols = torch.meshgrid(torch.arange(h, dtype=torch.float64, device=last.device),
                                 torch.arange(w, dtype=torch.float64, device=last.device), indexing="ij")
     cells = torch.stack([rows.flatten(), cols.flatten(), torch.ones(h * w, dtype=torch.float64, device=last.device)])

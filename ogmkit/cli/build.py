@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..schema import DEFAULT_CAMERA_CODEC, DEFAULT_CAMERA_QUALITY
+from ..schema import CAMERA_CODECS, DEFAULT_CAMERA_CODEC, DEFAULT_CAMERA_QUALITY
 
 app = typer.Typer(help="Build aligned OGM / camera / map sequences into a Zarr store.", no_args_is_help=True)
 
@@ -27,12 +27,7 @@ class ExecutorKind(str, Enum):
     dask = "dask"
 
 
-class CameraCodec(str, Enum):
-    jpeg = "jpeg"
-    webp = "webp"
-    avif = "avif"
-    png = "png"
-    zstd = "zstd"
+CameraCodec = Enum("CameraCodec", {c: c for c in CAMERA_CODECS}, type=str)   #: the build's codecs (ogmkit.schema)
 
 
 CAMERA_CODEC_HELP = ("How camera images are stored: jpeg, webp, avif (lossy, at --camera-quality), png or zstd "

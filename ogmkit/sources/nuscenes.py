@@ -58,6 +58,7 @@ class NuScenesSource:
         self.root = Path(spec.dataroot)
         self._map_cache = {}
         self._camera_cache = {}
+        self._lidar_cache = {}
 
     def __getstate__(self):
         # The tables are re-read in the receiving process (large to ship, quick to read).
@@ -84,11 +85,15 @@ class NuScenesSource:
     def scenes(self) -> list[str]:
         return [s["name"] for s in self.tables.scene]
 
+    @cached_property
+    def _scenes_by_name(self) -> dict:
+        return {s["name"]: s for s in self.tables.scene}
+
     def _scene(self, name: str) -> dict:
-        for s in self.tables.scene:
-            if s["name"] == name:
-                return s
-        raise SourceError(f"scene {name} is not in {self.root}/{self.spec.version}")
+        try:
+            return self._scenes_by_name[name]
+        except KeyError:
+            raise SourceError(f"scene {name} is not in {self.root}/{self.spec.version}") from None
 
     def location(self, scene: str) -> str:
         return self.tables.get("log", self._scene(scene)["log_token"])["location"]
@@ -119,6 +124,13 @@ class NuScenesSource:
         return out
 
     def _lidar_records(self, scene: str) -> tuple[list[dict], list[str]]:
+        """The scene's LIDAR_TOP sample_data to build from, and notes; once per scene (it stats
+        every sweep file, and scene_info, describe, frames and the map raster all need it)."""
+        if scene not in self._lidar_cache:
+            self._lidar_cache[scene] = self._find_lidar_records(scene)
+        return self._lidar_cache[scene]
+
+    def _find_lidar_records(self, scene: str) -> tuple[list[dict], list[str]]:
         chain = self._chain(scene, "LIDAR_TOP")
         if not chain:
             raise SourceError(f"scene {scene}: no LIDAR_TOP sample_data")
@@ -131,7 +143,8 @@ class NuScenesSource:
         return chain, notes
 
     def scene_info(self, scene: str) -> SceneInfo:
-        chain, notes = self._lidar_records(scene)
+        chain, lidar_notes = self._lidar_records(scene)
+        notes = list(lidar_notes)                  # the cached list stays as it is
         ts = np.array([sd["timestamp"] for sd in chain])
         rate = float(1e6 / np.median(np.diff(ts))) if len(ts) > 1 else 0.0
         chains, cam_notes = self._camera_chains(scene)
