@@ -153,3 +153,59 @@ def test_the_docs_example_runs():
     text = (Path(__file__).resolve().parents[1] / "docs" / "diffusion.md").read_text()
     code = re.findall(r"```python\n(.*?)```", text, re.S)[0]      # the refinement example (training needs a run)
     exec(compile(code, "docs/diffusion.md", "exec"), {})
+
+
+def test_temporal_convs_run_as_2d_convs_with_the_same_result():
+    """diffusers' (3, 1, 1) Conv3d layers are swapped for TimeConv3d: same parameters, same output."""
+    from lopr_models.models.diffusion_unet import TimeConv3d
+
+    conv = torch.nn.Conv3d(4, 6, (3, 1, 1), padding=(1, 0, 0))
+    fast = TimeConv3d.like(conv)
+    x = torch.randn(2, 4, 5, 3, 7)
+    assert torch.allclose(conv(x), fast(x), atol=1e-6) and fast.state_dict().keys() == conv.state_dict().keys()
+    dec = DiffusionDecoder(DiffusionDecoderConfig.tiny())
+    assert not any(type(m) is torch.nn.Conv3d for m in dec.modules())
+    assert sum(isinstance(m, TimeConv3d) for m in dec.modules()) > 0
+    with pytest.raises(ValueError, match="not a plain temporal convolution"):
+        TimeConv3d.like(torch.nn.Conv3d(4, 4, 3))
+
+
+def test_patch_size_folds_cells_into_channels():
+    """patch_size p: the UNet runs on H / p; frames must divide by p * 2 ** (levels - 1)."""
+    cfg = dataclasses.replace(DiffusionDecoderConfig.tiny(), patch_size=2)
+    dec = DiffusionDecoder(cfg).eval()
+    x_true, x_hat, x_prev = window(1, cfg.delta)
+    assert dec.unet.conv_in.in_channels == 3 * 4 and dec.unet.conv_out.out_channels == 4
+    out = dec.refine(x_hat, x_prev, steps=2, sampler="ddim", generator=gen(0))
+    assert out.shape == x_hat.shape
+    loss = dec.training_loss(x_true, x_hat, x_prev, gen(1))["loss"]
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="divisible by 4"):
+        dec.unet(torch.randn(1, 3, cfg.delta, 6, 6), 0)
+    with pytest.raises(ValueError, match="patch_size >= 1"):
+        DiffusionDecoderConfig(patch_size=0)
+
+
+def test_speed_benchmark_json_at_tiny_size():
+    """benchmarks/diffusion.py's figures, in process at the tests' size: every key the issue names, the
+    full chain timed end to end or scaled from its first steps (--max-seconds 0)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench_dir = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench_dir))
+    try:
+        spec = importlib.util.spec_from_file_location("diffusion_benchmark", bench_dir / "diffusion.py")
+        bench = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench)
+        out = bench.main(["--json", "--size", "tiny", "--few-steps", "2", "--threads", "1", "--device", "cpu",
+                          "--max-seconds", "0", "--full-timed-steps", "2"])
+    finally:
+        sys.path.remove(str(bench_dir))
+    for k in ("full_steps", "full_hz", "few_steps", "few_hz", "speedup", "peak_memory_mb", "gflop", "matmul_gflops",
+              "bound_hz"):
+        assert isinstance(out[k], (int, float)) and out[k] > 0, k
+    assert out["full_steps"] == DiffusionDecoderConfig.tiny().num_train_timesteps and out["few_steps"] == 2
+    assert out["full_extrapolated"] is True and out["gflop"] == pytest.approx(2 * out["results"]["cpu"]["step_gflop"])
+    assert out["speedup"] > 3                     # 50 steps against 2: about 25x, timing noise aside

@@ -102,17 +102,21 @@ def test_values_match_direct_computation(synth_store, tmp_path):
     assert hm.n_sequences == 3 and res[0].samples == 1
     ds = OGMSequenceDataset(synth_store, split="train", future=15)
     idx = np.unique(np.linspace(0, len(ds) - 1, 3).round().astype(int))
-    per_seq, per_mse = [], []
+    per_seq, per_mse, tc, tc_true = [], [], [], []
     for i in idx:
         x = ds[int(i)]["ogm"].numpy()
         pred = np.repeat(x[4:5], 15, axis=0)
         per_seq.append(M.image_similarity(pred, x[5:]).mean())
         per_mse.append(M.mse(pred, x[5:]).mean())
+        tc.append(M.image_similarity(x[4], x[4]))                  # a frozen forecast: every pair is (x4, x4)
+        tc_true.append(M.image_similarity(x[6:], x[5:-1]).mean())
     mean, sem = M.summarize(np.array(per_seq))
     assert hm.is_mean == pytest.approx(mean) and hm.is_sem == pytest.approx(sem)
     assert hm.mse_mean == pytest.approx(np.mean(per_mse))
     assert len(hm.is_curve_mean) == 15
     assert hm.is_per_sequence == pytest.approx(per_seq)
+    assert hm.tc_mean == pytest.approx(np.mean(tc)) and hm.tc_true_mean == pytest.approx(np.mean(tc_true))
+    assert hm.tc_true_mean > hm.tc_mean        # the truth moves, the fixed frame does not
 
 
 def test_paired_difference_compares_window_by_window(synth_store):

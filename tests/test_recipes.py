@@ -110,6 +110,42 @@ def test_table2_tiny_trains_every_baseline_and_writes_one_row_per_model(lopr_rec
     assert (pub / "results.md").is_file()
 
 
+def test_diffusion_recipe_tiny_refines_lopr_and_reports_temporal_consistency(lopr_recipe_run, synth_store, tmp_path):
+    """The diffusion-decoder recipe at its tiny size on Table 2's stages (given): a train_diffusion stage,
+    model specs with stage references in their options (@lopr::diffusion=@diffusion&...), one table
+    over two evaluations, the refined rows charged with the decoder's training and a TC column."""
+    pytest.importorskip("diffusers")
+    taken = {f"table2.{n}": json.loads((lopr_recipe_run / n / "stage.json").read_text())["output"]
+             for n in ("vaegan", "latents", "lopr")}
+    out = tmp_path / "dd"
+    run_recipe(REPO / "recipes" / "diffusion_decoder.json", out, size="tiny",
+               stores={"table2.store": synth_store, **taken}, jobs=0, say=lambda m: None)
+    assert json.loads((out / "diffusion" / "train_summary.json").read_text())["step"] == 2
+    rows = {r["model"]: r for r in csv.DictReader(open(out / "diffusion_decoder.csv"))}
+    recipe = load_recipe(REPO / "recipes" / "diffusion_decoder.json", "tiny")
+    assert set(rows) == set(recipe["stages"]["eval_15"]["models"])
+    for name in ("lopr+ddpm_all", "lopr+ddim_5"):
+        r = rows[name]
+        assert r["train_steps"] == "2" and r["batch"] == "2" and r["K"] == "2", r    # the decoder's budget
+        assert float(r["tc_15"]) > 0 and float(r["tc_true_15"]) > 0 and r["d_against_15_n"] == "2"
+    assert rows["lopr"]["train_steps"] == "2" and rows["fixed_frame"]["train_steps"] == ""
+    md = (out / "diffusion_decoder.md").read_text()
+    assert "TC 5→15 (truth)" in md and md.count("\n| ") == len(rows) + 1
+    paired = json.loads((out / "eval_15" / "paired.json").read_text())
+    assert {"a": "lopr+ddim_5", "b": "lopr+ddpm_all"}.items() <= next(
+        p for p in paired if p["a"] == "lopr+ddim_5" and p["b"] == "lopr+ddpm_all").items()
+
+
+def test_stage_references_inside_model_specs():
+    from lopr_models.recipes.spec import _rename_refs, refs, resolve
+
+    spec = "@lopr::diffusion=@dec/run&sampler=ddim&steps=5"
+    assert refs(spec) == {"lopr", "dec"} and refs("fixed_frame") == set() and refs("a@b") == set()
+    assert resolve(spec, {"lopr": "/r/lopr", "dec": "/r/d"}) == "/r/lopr::diffusion=/r/d/run&sampler=ddim&steps=5"
+    assert resolve("@store", {"store": 3}) == 3 and resolve("@s/x.zarr", {"s": "/o"}) == "/o/x.zarr"
+    assert _rename_refs(spec, "t2.") == "@t2.lopr::diffusion=@t2.dec/run&sampler=ddim&steps=5"
+
+
 def test_ready_stages_start_in_recipe_order(tmp_path):
     """A stage that became ready while the slots were full keeps its place behind an earlier stage."""
     (tmp_path / "benchmarks").mkdir()
@@ -147,12 +183,13 @@ def test_synthetic_store_stage_and_recipe_errors(tmp_path):
 
 
 #: benchmark recipes whose tiny run takes over 10 s: run with -m slow (their files still load above)
-SLOW_TINY = ("lopr_speed", "training_speed")
+SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
 
 
 @pytest.mark.parametrize("name", [pytest.param(p.stem, marks=pytest.mark.slow) if p.stem in SLOW_TINY else p.stem
                                   for p in RECIPES if p.stem not in ("lopr_vs_fixed_frame", "conditioning_ablation",
-                                                                     "ego_warp_baselines", "table2")])
+                                                                     "ego_warp_baselines", "table2",
+                                                                     "diffusion_decoder")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
+
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -135,3 +137,26 @@ def test_cli_errors_are_one_line(vaegan_ckpt, synth_store, tmp_path, args, messa
 def test_train_config_checks():
     with pytest.raises(ValueError, match="rate_hz > 0"):
         DiffusionTrainConfig(rate_hz=0)
+
+
+def test_teacher_cache_gives_the_uncached_teacher_frames(vaegan_ckpt, synth_store):
+    """With teacher_cache, each window's teacher frames are the VAE-GAN decodings of its own store
+    frames (looked up by the stream position the engine passes), computed once per frame."""
+    from lopr_models import load_checkpoint
+    from lopr_models.models.diffusion_decoder import DiffusionDecoder, DiffusionDecoderConfig
+    from lopr_models.training.diffusion import DiffusionTask, _dataset
+
+    cfg = DiffusionTrainConfig(teacher_cache=1000, augment=False, window_step=3)
+    ds = _dataset(cfg, 4, synth_store, None, None)
+    v = load_checkpoint(vaegan_ckpt)
+    task = DiffusionTask(DiffusionDecoder(DiffusionDecoderConfig.tiny()), v, cfg, ds)
+    fetch = task.fetcher()
+    for positions in (np.arange(0, 3), np.arange(len(ds) - 1, len(ds) + 2)):     # the second crosses an epoch
+        items = [(int(task.epoch_order(p // len(ds))[p % len(ds)]), int(p // len(ds))) for p in positions]
+        batch = fetch(items)
+        got = task.to_device(batch, 0, 0, positions)
+        want = task.windows(batch)
+        assert torch.allclose(got["x_hat"], want["x_hat"], atol=1e-5) and torch.equal(got["x_true"], want["x_true"])
+    assert 0 < len(task._cache) <= 6 * 4
+    with pytest.raises(ValueError, match="teacher_cache needs augment = false"):
+        DiffusionTrainConfig(teacher_cache=10)

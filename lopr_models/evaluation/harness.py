@@ -11,7 +11,10 @@ sequence:
   sequence's IS is that sample's mean over the horizon;
 * MSE and SSIM of the chosen sample, averaged over the horizon; F1 of occupied cells (p >= 0.85)
   of the chosen sample, with the counts pooled over the horizon (sequences without any occupied
-  cell in prediction and truth are left out of the F1 mean).
+  cell in prediction and truth are left out of the F1 mean);
+* temporal consistency: the mean IS between consecutive frames of the chosen sample (``tc``), beside
+  the same figure of the true future frames (``tc_true``). A forecast that flickers scores above the
+  truth, one that freezes below it.
 
 Each figure is reported as mean +- standard error over the sequences (:func:`metrics.summarize`).
 
@@ -63,6 +66,10 @@ class HorizonMetrics:
     f1_mean: float = math.nan
     f1_sem: float = math.nan
     n_f1: int = 0
+    tc_mean: float = math.nan        #: mean IS between consecutive frames of the chosen sample
+    tc_sem: float = math.nan
+    tc_true_mean: float = math.nan   #: the same for the true future frames
+    tc_true_sem: float = math.nan
     is_curve_mean: list = field(default_factory=list)   #: per future frame, over sequences
     is_curve_sem: list = field(default_factory=list)
     #: best-of-K IS of each window (mean over its future frames), in window order: the same windows
@@ -102,6 +109,7 @@ class ModelResult:
 class _Acc:
     def __init__(self):
         self.is_seq, self.is_frames, self.mse, self.ssim, self.f1 = [], [], [], [], []
+        self.tc, self.tc_true = [], []
 
 
 def _summary(values: list) -> tuple[float, float]:
@@ -122,6 +130,13 @@ def paired_difference(a: HorizonMetrics, b: HorizonMetrics) -> dict:
     d = x - y
     mean, sem = M.summarize(d)
     return {"mean": float(mean), "sem": float(sem), "wins": int((d < 0).sum()), "n": int(d.size)}
+
+
+def _consecutive_is(frames: np.ndarray, threads: int) -> np.ndarray:
+    """Mean IS between consecutive frames of ``(B, T, H, W)`` -> ``(B,)`` (NaN when ``T < 2``)."""
+    if frames.shape[1] < 2:
+        return np.full(frames.shape[0], np.nan)
+    return np.asarray(M.image_similarity(frames[:, 1:], frames[:, :-1], num_threads=threads)).mean(axis=1)
 
 
 def _safe(s: str) -> str:
@@ -207,6 +222,8 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
                 speed_cond = {k: v[:1] for k, v in batch.items()
                               if k in CONDITIONING_KEYS and isinstance(v, torch.Tensor)}
             B = obs.shape[0]
+            threads = max(1, torch.get_num_threads())
+            tc_true = _consecutive_is(target, threads)
             for mi, (label, _, model) in enumerate(loaded):
                 cond = {k: (batch[k].to(device) if isinstance(batch[k], torch.Tensor) else batch[k])
                         for k in model.conditioning_keys if k in batch}
@@ -214,7 +231,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
                 with torch.inference_mode():
                     pred = model.predict(obs.to(device), int(h), K, conditioning=cond, generator=gens[mi])
                 pred = pred.float().cpu().numpy()
-                is_v = M.image_similarity(pred, target[:, None], num_threads=max(1, torch.get_num_threads()))
+                is_v = M.image_similarity(pred, target[:, None], num_threads=threads)
                 best, choice = M.best_of_k(is_v)
                 chosen = pred[np.arange(B), choice]
                 a = accs[mi]
@@ -225,6 +242,8 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
                 tp, fp, fn = (c.sum(axis=1) for c in M.occupied_confusion(chosen, target))
                 den = 2 * tp + fp + fn
                 a.f1 += np.where(den > 0, 2 * tp / np.maximum(den, 1), np.nan).tolist()
+                a.tc += _consecutive_is(chosen, threads).tolist()
+                a.tc_true += tc_true.tolist()
                 for b in range(B):
                     if pos + b in gif_at:
                         order = [int(choice[b])] + [k for k in range(K) if k != int(choice[b])][:2]
@@ -247,6 +266,8 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
             hm.ssim_mean, hm.ssim_sem = _summary(a.ssim)
             hm.f1_mean, hm.f1_sem = _summary(a.f1)
             hm.n_f1 = int(np.isfinite(a.f1).sum())
+            hm.tc_mean, hm.tc_sem = _summary(a.tc)
+            hm.tc_true_mean, hm.tc_true_sem = _summary(a.tc_true)
             if a.is_frames:
                 cm, cs = M.summarize(np.concatenate(a.is_frames), axis=0)
                 hm.is_curve_mean, hm.is_curve_sem = np.atleast_1d(cm).tolist(), np.atleast_1d(cs).tolist()

@@ -77,7 +77,9 @@ def write_results(results: Sequence[ModelResult], out: str | os.PathLike, horizo
         f"IS: Image Similarity (lower is better) of the best of K samples per sequence (chosen by the "
         f"lowest mean IS over the horizon), averaged over the horizon's frames; mean ± standard error "
         f"over sequences. Deterministic models give K = 1. MSE, SSIM (mean over frames) and F1 of occupied "
-        f"cells (p ≥ 0.85, counts pooled over the horizon) are of the chosen sample.",
+        f"cells (p ≥ 0.85, counts pooled over the horizon) are of the chosen sample. Temporal consistency "
+        f"(results.csv `tc_*`): mean IS between consecutive frames of the chosen sample, beside the same for "
+        f"the true frames (`tc_true_*`).",
         f"Hz: 1 / median time of one {meta.get('speed_horizon', 15)}-frame prediction (1 sample, batch 1) "
         f"after warm-up on {meta.get('device', 'cpu')}"
         + (f" ({meta['threads']} torch threads)" if meta.get("threads") else "") + f". Memory: {r0.memory_kind}.",
@@ -91,7 +93,8 @@ def write_results(results: Sequence[ModelResult], out: str | os.PathLike, horizo
     for h in horizons:
         k = f"{observed}_{h}"
         cols += [f"n_{k}", f"is_{k}_mean", f"is_{k}_sem", f"mse_{k}_mean", f"mse_{k}_sem", f"ssim_{k}_mean",
-                 f"ssim_{k}_sem", f"f1_{k}_mean", f"f1_{k}_sem", f"note_{k}"]
+                 f"ssim_{k}_sem", f"f1_{k}_mean", f"f1_{k}_sem", f"tc_{k}_mean", f"tc_{k}_sem", f"tc_true_{k}_mean",
+                 f"note_{k}"]
 
     def num(v):
         return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.6g}"
@@ -105,7 +108,8 @@ def write_results(results: Sequence[ModelResult], out: str | os.PathLike, horizo
             for h in horizons:
                 hm = r.horizons.get(h) or HorizonMetrics(h, observed, note="not evaluated")
                 row += [hm.n_sequences, num(hm.is_mean), num(hm.is_sem), num(hm.mse_mean), num(hm.mse_sem),
-                        num(hm.ssim_mean), num(hm.ssim_sem), num(hm.f1_mean), num(hm.f1_sem), hm.note]
+                        num(hm.ssim_mean), num(hm.ssim_sem), num(hm.f1_mean), num(hm.f1_sem), num(hm.tc_mean),
+                        num(hm.tc_sem), num(hm.tc_true_mean), hm.note]
             w.writerow(row)
 
     def clean(o):

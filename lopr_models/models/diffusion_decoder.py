@@ -55,6 +55,7 @@ class DiffusionDecoderConfig:
     block_out_channels: tuple[int, ...] = (64, 128, 256, 256)  #: UNet widths per level (/2 spatially per level)
     layers_per_block: int = 2                               #: ResNet + temporal conv pairs per down level
     norm_num_groups: int = 32
+    patch_size: int = 1                                     #: p x p cells folded into channels (UNet at H / p)
     temporal_dropout: float = 0.1                           #: dropout in diffusers' temporal convs
     num_train_timesteps: int = 1000
     beta_schedule: str = "linear"                           #: "linear", "scaled_linear", "squaredcos_cap_v2"
@@ -66,8 +67,8 @@ class DiffusionDecoderConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "block_out_channels", tuple(int(c) for c in self.block_out_channels))
-        if self.delta < 1 or self.layers_per_block < 1 or self.num_train_timesteps < 2:
-            raise ValueError("delta >= 1, layers_per_block >= 1 and num_train_timesteps >= 2 needed")
+        if self.delta < 1 or self.layers_per_block < 1 or self.num_train_timesteps < 2 or self.patch_size < 1:
+            raise ValueError("delta >= 1, layers_per_block >= 1, num_train_timesteps >= 2 and patch_size >= 1 needed")
         if not self.block_out_channels or any(c < 1 or c % self.norm_num_groups for c in self.block_out_channels):
             raise ValueError(f"block_out_channels {self.block_out_channels} must be positive multiples of "
                              f"norm_num_groups ({self.norm_num_groups})")
@@ -111,7 +112,7 @@ class DiffusionDecoder(nn.Module):
         self.config = config
         self.unet = DenoiserUNet3D(in_channels=3, out_channels=1, block_out_channels=config.block_out_channels,
                                    layers_per_block=config.layers_per_block, norm_num_groups=config.norm_num_groups,
-                                   temporal_dropout=config.temporal_dropout)
+                                   temporal_dropout=config.temporal_dropout, patch_size=config.patch_size)
         self.noise_scheduler = self.make_scheduler("ddpm")
 
     # ---------------------------------------------------------------------------------------------

@@ -11,17 +11,48 @@ It is ``diffusers.UNet3DConditionModel`` without the text conditioning: the same
 cross-attention layers on a dummy text embedding and a temporal transformer that this decoder does not
 need (the conditioning enters as extra input channels instead). Here the mid block is two
 ResNet + temporal-conv pairs.
+
+Two choices for speed, neither changing what the network computes:
+
+* diffusers' temporal convolutions are ``Conv3d`` with a ``(3, 1, 1)`` kernel, which PyTorch's CPU
+  backend runs through its slow generic 3D path (about half the forward time, measured). They are
+  swapped for :class:`TimeConv3d`, the same module and parameters, whose forward is the equivalent
+  ``(3, 1)`` 2D convolution over ``(time, pixels)``.
+* ``patch_size`` p > 1 folds p x p cells into channels before ``conv_in`` and unfolds them after
+  ``conv_out`` (``pixel_unshuffle`` / ``pixel_shuffle``, as pixel-space diffusion models do to cut the
+  cost of the full-resolution levels): the UNet runs at ``H / p``.
 """
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from diffusers.models.resnet import ResnetBlock2D, TemporalConvLayer
 from diffusers.models.unets.unet_3d_blocks import DownBlock3D, UpBlock3D
 
-__all__ = ["DenoiserUNet3D"]
+__all__ = ["DenoiserUNet3D", "TimeConv3d"]
+
+
+class TimeConv3d(nn.Conv3d):
+    """A ``Conv3d`` whose kernel is ``(k, 1, 1)`` (a convolution over time only), run as the equivalent
+    2D convolution on ``(B, C, T, H * W)``: the same parameters and result, on the fast 2D kernels."""
+
+    @classmethod
+    def like(cls, conv: nn.Conv3d) -> "TimeConv3d":
+        if conv.kernel_size[1:] != (1, 1) or conv.stride != (1, 1, 1) or conv.padding[1:] != (0, 0) \
+                or conv.dilation != (1, 1, 1) or conv.groups != 1 or conv.padding_mode != "zeros":
+            raise ValueError(f"{conv} is not a plain temporal convolution")
+        new = cls(conv.in_channels, conv.out_channels, conv.kernel_size, padding=conv.padding,
+                  bias=conv.bias is not None, device=conv.weight.device, dtype=conv.weight.dtype)
+        new.load_state_dict(conv.state_dict())
+        return new
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, c, t, h, w = x.shape
+        y = F.conv2d(x.reshape(b, c, t, h * w), self.weight[..., 0], self.bias, padding=(self.padding[0], 0))
+        return y.reshape(b, -1, y.shape[2], h, w)
 
 
 class DenoiserUNet3D(nn.Module):
@@ -30,8 +61,13 @@ class DenoiserUNet3D(nn.Module):
 
     def __init__(self, in_channels: int = 3, out_channels: int = 1,
                  block_out_channels: tuple[int, ...] = (64, 128, 256, 256), layers_per_block: int = 2,
-                 norm_num_groups: int = 32, temporal_dropout: float = 0.1, norm_eps: float = 1e-5):
+                 norm_num_groups: int = 32, temporal_dropout: float = 0.1, norm_eps: float = 1e-5,
+                 patch_size: int = 1):
         super().__init__()
+        if patch_size < 1:
+            raise ValueError(f"patch_size must be >= 1, got {patch_size}")
+        self.patch_size = int(patch_size)
+        in_channels, out_channels = in_channels * patch_size ** 2, out_channels * patch_size ** 2
         if not block_out_channels or any(c % norm_num_groups for c in block_out_channels):
             raise ValueError(f"every width of {block_out_channels} must be a multiple of norm_num_groups "
                              f"({norm_num_groups})")
@@ -75,10 +111,14 @@ class DenoiserUNet3D(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Dropout) and m.p == 0.1:
                 m.p = float(temporal_dropout)
+        for m in list(self.modules()):
+            for name, child in list(m.named_children()):
+                if type(child) is nn.Conv3d:
+                    setattr(m, name, TimeConv3d.like(child))
 
     def forward(self, sample: Tensor, timestep: Tensor | int) -> Tensor:
         b, _, f, h, w = sample.shape
-        factor = 2 ** (self.num_levels - 1)
+        factor = self.patch_size * 2 ** (self.num_levels - 1)
         if h % factor or w % factor:
             raise ValueError(f"frames of {h} x {w} must be divisible by {factor} for this UNet")
         t = torch.as_tensor(timestep, device=sample.device)
@@ -87,6 +127,8 @@ class DenoiserUNet3D(nn.Module):
         emb = emb.repeat_interleave(f, dim=0)                                  # (B * F, temb)
 
         x = sample.permute(0, 2, 1, 3, 4).reshape(b * f, -1, h, w)           # frames of a window are adjacent
+        if self.patch_size > 1:
+            x = F.pixel_unshuffle(x, self.patch_size)
         x = self.conv_in(x)
         skips: tuple[Tensor, ...] = (x,)
         for block in self.down_blocks:
@@ -99,4 +141,6 @@ class DenoiserUNet3D(nn.Module):
             res, skips = skips[-n:], skips[:-n]
             x = block(hidden_states=x, res_hidden_states_tuple=res, temb=emb, num_frames=f)
         x = self.conv_out(self.conv_act(self.conv_norm_out(x)))
+        if self.patch_size > 1:
+            x = F.pixel_shuffle(x, self.patch_size)
         return x.reshape(b, f, -1, h, w).permute(0, 2, 1, 3, 4)

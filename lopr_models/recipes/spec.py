@@ -4,14 +4,19 @@ from __future__ import annotations
 import copy
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Mapping
 
-__all__ = ["STAGE_KINDS", "DONE", "RecipeError", "load_recipe", "refs", "resolve", "expand", "closure"]
+__all__ = ["STAGE_KINDS", "DONE", "RecipeError", "load_recipe", "refs", "string_refs", "resolve", "expand", "closure"]
 
-STAGE_KINDS = ("synthetic_store", "recipe_stage", "train_vaegan", "train_lopr", "train_baseline", "encode", "reconstruction", "evaluate",
-               "benchmark")
+STAGE_KINDS = ("synthetic_store", "recipe_stage", "train_vaegan", "train_lopr", "train_baseline", "train_diffusion",
+               "encode", "reconstruction", "evaluate", "benchmark")
 DONE = "stage.json"
+
+#: ``@stage`` or ``@stage/sub/path`` at the start of a string or after ``=`` (inside a model spec's
+#: options: ``"@lopr::diffusion=@diffusion&steps=5"`` names the stages ``lopr`` and ``diffusion``).
+_REF = re.compile(r"(?:^|(?<==))@([A-Za-z0-9_.\-]+)((?:/[^&,]*)?)")
 
 
 class RecipeError(ValueError):
@@ -55,9 +60,14 @@ def load_recipe(path: str | os.PathLike, size: str = "full") -> dict:
     return data
 
 
+def string_refs(s: str) -> list[str]:
+    """The stages a string names, in order (``"@lopr::diffusion=@dec"`` -> ``["lopr", "dec"]``)."""
+    return [m.group(1) for m in _REF.finditer(s)]
+
+
 def refs(obj: Any) -> set[str]:
-    if isinstance(obj, str) and obj.startswith("@"):
-        return {obj[1:].split("/", 1)[0]}
+    if isinstance(obj, str):
+        return set(string_refs(obj))
     if isinstance(obj, dict):
         return set().union(*(refs(v) for v in obj.values())) if obj else set()
     if isinstance(obj, list):
@@ -66,9 +76,10 @@ def refs(obj: Any) -> set[str]:
 
 
 def resolve(obj: Any, outputs: Mapping[str, Any]) -> Any:
-    if isinstance(obj, str) and obj.startswith("@"):
-        name, sep, sub = obj[1:].partition("/")
-        return f"{outputs[name]}/{sub}" if sep else outputs[name]
+    if isinstance(obj, str) and obj.startswith("@") and _REF.fullmatch(obj) and not _REF.fullmatch(obj).group(2):
+        return outputs[obj[1:]]                     # a whole-string reference keeps its output's type
+    if isinstance(obj, str):
+        return _REF.sub(lambda m: f"{outputs[m.group(1)]}{m.group(2)}", obj)
     if isinstance(obj, dict):
         return {k: resolve(v, outputs) for k, v in obj.items()}
     if isinstance(obj, list):
@@ -103,8 +114,8 @@ def expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
 
 
 def _rename_refs(obj: Any, prefix: str) -> Any:
-    if isinstance(obj, str) and obj.startswith("@"):
-        return "@" + prefix + obj[1:]      # (a sub-path stays behind the renamed stage)
+    if isinstance(obj, str):               # (a sub-path stays behind the renamed stage)
+        return _REF.sub(lambda m: f"@{prefix}{m.group(1)}{m.group(2)}", obj)
     if isinstance(obj, dict):
         return {k: _rename_refs(v, prefix) for k, v in obj.items()}
     if isinstance(obj, list):

@@ -81,6 +81,20 @@ def _train_baseline(st: dict, out: Path) -> str:
     return str(out / "run")
 
 
+def _train_diffusion(st: dict, out: Path) -> str:
+    """The diffusion batch decoder through ``lopr train diffusion`` against the frozen VAE-GAN
+    ``st["vaegan"]``; the output is the run directory (``SPEC::diffusion=@stage`` in an evaluation)."""
+    from ..training.diffusion import train_diffusion
+
+    (out / "config.json").write_text(json.dumps(st["config"], indent=2))
+    r = train_diffusion(st["vaegan"], st["data"], out / "run", out / "config.json", device=st.get("device", "cpu"),
+                        split=st.get("split"), scenes=_scenes(st.get("scenes")), steps=st.get("steps"),
+                        progress=False, log=lambda m: _log(out, m))
+    keep = ("model", "step", "parameters", "seconds", "sec_per_step", "world_size", "vaegan")
+    (out / "train_summary.json").write_text(json.dumps({k: r[k] for k in keep}, indent=2) + "\n")
+    return str(out / "run")
+
+
 def _encode(st: dict, out: Path) -> str:
     from ..encode import encode_store
 
@@ -137,7 +151,7 @@ def _benchmark(st: dict, out: Path) -> dict:
 
 _KINDS: dict[str, Callable[[dict, Path], Any]] = {
     "synthetic_store": _synthetic_store, "train_vaegan": _train_vaegan, "train_lopr": _train_lopr,
-    "train_baseline": _train_baseline, "encode": _encode, "reconstruction": _reconstruction, "evaluate": _evaluate, "benchmark": _benchmark}
+    "train_baseline": _train_baseline, "train_diffusion": _train_diffusion, "encode": _encode, "reconstruction": _reconstruction, "evaluate": _evaluate, "benchmark": _benchmark}
 
 
 def _log(out: Path, message: str) -> None:

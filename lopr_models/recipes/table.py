@@ -18,6 +18,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from .spec import string_refs
+
 __all__ = ["model_table_rows", "write_model_table"]
 
 
@@ -25,7 +27,7 @@ def _training(stage: dict | None, info: dict | None) -> dict:
     """Steps, batch and training minutes of the stage that trained a model (empty for a registered
     name). The minutes are the sum of the run's logged step times (``log.csv``'s ``sec``), so a run
     resumed across sessions counts each step once; the stage's wall time when there is no log."""
-    if not stage or not info or stage.get("kind") not in ("train_baseline", "train_lopr"):
+    if not stage or not info or stage.get("kind") not in ("train_baseline", "train_lopr", "train_diffusion"):
         return {}
     train = stage.get("config", {}).get("train", {})
     out = {"train_steps": stage.get("steps") or train.get("steps"), "batch": train.get("batch_size"),
@@ -52,32 +54,49 @@ def _paired(paired: list[dict], a: str, b: str, horizon: int) -> dict | None:
     return None
 
 
+def _evaluations(spec: dict) -> list[str]:
+    ev = spec["evaluation"]
+    return [ev] if isinstance(ev, str) else list(ev)
+
+
 def model_table_rows(recipe: dict, summary: dict, spec: dict) -> tuple[list[dict], list[int]]:
-    """One dict per evaluated model, in the evaluation's order, and the horizons."""
+    """One dict per evaluated model, in the (first) evaluation's order, and the horizons. ``spec["evaluation"]``
+    is one evaluate stage or a list of them (e.g. one per horizon, run side by side) over the same models;
+    a model's Hz, memory and parameters are the first evaluation's."""
     stages = summary["stages"]
-    ev = stages[spec["evaluation"]]["output"]
-    results = json.loads((Path(ev["results"]).parent / "results.json").read_text())["results"]
-    models_of = recipe["stages"][spec["evaluation"]]["models"]
     ref, against = spec.get("reference", "fixed_frame"), spec.get("against")
-    rows, horizons = [], []
-    for r in results:
-        src = models_of.get(r["name"], "")
-        stage_name = src[1:].split("/")[0] if isinstance(src, str) and src.startswith("@") else None
-        row: dict[str, Any] = {"model": r["name"], "stochastic": r["stochastic"], "K": r["samples"],
-                               "params_m": r.get("params_m"), "hz": r["hz"], "memory_mb": r["memory_mb"],
-                               "is_recon": r.get("is_recon"), "is_recon_sem": r.get("is_recon_sem"),
-                               **_training(recipe["stages"].get(stage_name), stages.get(stage_name))}
-        for h, m in sorted(r["horizons"].items(), key=lambda kv: int(kv[0])):
-            h = int(h)
-            horizons += [h] if h not in horizons else []
-            row[f"is_{h}"], row[f"is_{h}_sem"], row[f"n_{h}"] = m["is_mean"], m["is_sem"], m["n_sequences"]
-            for tag, other in (("ref", ref), ("against", against)):
-                p = _paired(ev["paired"], r["name"], other, h) if other and other != r["name"] else None
-                if p:
-                    row[f"d_{tag}_{h}"], row[f"d_{tag}_{h}_sem"] = p["mean"], p["sem"]
-                    row[f"d_{tag}_{h}_wins"], row[f"d_{tag}_{h}_n"] = p["wins"], p["n"]
-        rows.append(row)
-    return rows, sorted(horizons)
+    rows: dict[str, dict] = {}
+    horizons: list[int] = []
+    for ev_name in _evaluations(spec):
+        ev = stages[ev_name]["output"]
+        results = json.loads((Path(ev["results"]).parent / "results.json").read_text())["results"]
+        models_of = recipe["stages"][ev_name]["models"]
+        for r in results:
+            if r["name"] not in rows:
+                src = models_of.get(r["name"], "")
+                # The stage that trained what this row adds: a refined model ("@lopr::diffusion=@decoder") is
+                # charged with its decoder's training, a plain one with its own.
+                trained = [n for n in (string_refs(src) if isinstance(src, str) else [])
+                           if recipe["stages"].get(n, {}).get("kind", "").startswith("train_")]
+                stage_name = trained[-1] if trained else None
+                rows[r["name"]] = {"model": r["name"], "stochastic": r["stochastic"], "K": r["samples"],
+                                   "params_m": r.get("params_m"), "hz": r["hz"], "memory_mb": r["memory_mb"],
+                                   "is_recon": r.get("is_recon"), "is_recon_sem": r.get("is_recon_sem"),
+                                   **_training(recipe["stages"].get(stage_name), stages.get(stage_name))}
+            row = rows[r["name"]]
+            for h, m in sorted(r["horizons"].items(), key=lambda kv: int(kv[0])):
+                h = int(h)
+                horizons += [h] if h not in horizons else []
+                row[f"is_{h}"], row[f"is_{h}_sem"], row[f"n_{h}"] = m["is_mean"], m["is_sem"], m["n_sequences"]
+                if m.get("tc_mean") is not None:
+                    row[f"tc_{h}"], row[f"tc_{h}_sem"] = m["tc_mean"], m["tc_sem"]
+                    row[f"tc_true_{h}"] = m.get("tc_true_mean")
+                for tag, other in (("ref", ref), ("against", against)):
+                    p = _paired(ev["paired"], r["name"], other, h) if other and other != r["name"] else None
+                    if p:
+                        row[f"d_{tag}_{h}"], row[f"d_{tag}_{h}_sem"] = p["mean"], p["sem"]
+                        row[f"d_{tag}_{h}_wins"], row[f"d_{tag}_{h}_n"] = p["wins"], p["n"]
+    return list(rows.values()), sorted(horizons)
 
 
 def _num(v: Any, digits: int = 2) -> str:
@@ -109,13 +128,15 @@ def _verdicts(rows: list[dict], horizons: list[int], tag: str, name: str) -> lis
 def write_model_table(recipe: dict, summary: dict, out: Path) -> list[Path]:
     """``OUT/<file>.md`` and ``.csv`` for ``recipe["report"]["table"]``; returns the two paths."""
     spec = recipe["report"]["table"]
-    if spec["evaluation"] not in summary["stages"]:
+    if not set(_evaluations(spec)) <= set(summary["stages"]):
         return []
     rows, horizons = model_table_rows(recipe, summary, spec)
     ref, against = spec.get("reference", "fixed_frame"), spec.get("against")
     head = ["Model", "K", "Params (M)", "Budget (steps × batch)", "Train (min)"]
     head += [f"IS 5→{h}" for h in horizons] + [f"Δ {ref} 5→{h}" for h in horizons]
     head += [f"Δ {against} 5→{h}" for h in horizons] if against else []
+    tc_h = [h for h in horizons if any(f"tc_{h}" in r for r in rows)]
+    head += [f"TC 5→{h} (truth)" for h in tc_h]
     head += ["IS_recon", "Hz", "Memory (MB)"]
     lines = [f"# {recipe.get('report', {}).get('title', recipe['name'])}", "",
              f"Recipe `{Path(recipe['_path']).name}` (size `{summary['size']}`). {recipe.get('about', '')}", "",
@@ -126,14 +147,18 @@ def write_model_table(recipe: dict, summary: dict, out: Path) -> list[Path]:
         cells += [f"{_num(r.get(f'is_{h}'))} ± {_num(r.get(f'is_{h}_sem'))}" for h in horizons]
         cells += [_diff(r, "ref", h) for h in horizons]
         cells += [_diff(r, "against", h) for h in horizons] if against else []
+        cells += [f"{_num(r.get(f'tc_{h}'))} ({_num(r.get(f'tc_true_{h}'))})" for h in tc_h]
         recon = f"{_num(r['is_recon'])} ± {_num(r['is_recon_sem'])}" if r.get("is_recon") is not None else "—"
-        cells += [recon, _num(r["hz"], 1), _num(r["memory_mb"], 1)]
+        hz = r["hz"]
+        cells += [recon, f"{hz:.3g}" if isinstance(hz, float) and math.isfinite(hz) else "—", _num(r["memory_mb"], 1)]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "IS: Image Similarity (lower is better), best of K samples per window, mean ± standard error over "
               "windows. Δ: paired difference of IS window by window (the row's model minus the column's; negative: "
               "the row is better), mean ± standard error (windows where the row is better / windows); ** marks "
               "differences beyond 3 standard errors. IS_recon: IS of frames against their reconstruction through the "
               "model's latent space (LOPR's VAE-GAN, OccWorld-2D's tokenizer), the floor of a latent model's error. "
+              "TC (where reported): temporal consistency, the mean IS between consecutive frames of the chosen "
+              "sample, with the same figure of the true frames in brackets. "
               "Hz and memory: one 15-frame prediction at batch 1 on the "
               "evaluation's device (lopr eval's figures). Train: the sum of the logged step times of the model's training "
               "run on this machine (the store, and LOPR's VAE-GAN and latent encoding, are in the stage times).",

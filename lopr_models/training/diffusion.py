@@ -56,12 +56,21 @@ class DiffusionTrainConfig(EngineConfig):
     window_step: int = 0            #: store frames between window starts (0: the stride)
     augment: bool = True            #: the store's flips / rotations / time reversal, per (seed, epoch, window)
     teacher_chunk: int = 256        #: frames per VAE-GAN call when computing the teacher frames
+    #: store frames whose teacher decodings are kept in memory (0: none). A frame's teacher depends only
+    #: on the frozen VAE-GAN and the frame, and overlapping windows share frames, so on CPU, where the
+    #: VAE-GAN's encode + decode costs more than the denoiser's step, caching pays. Needs augment off
+    #: (an augmented window's frames are new images). 64 KiB per 128 x 128 frame.
+    teacher_cache: int = 0
     sample_steps: int = 10          #: DDIM steps of the refinement in the image grid
 
     def __post_init__(self):
         super().__post_init__()
-        if self.rate_hz <= 0 or self.window_step < 0 or self.teacher_chunk < 1 or self.sample_steps < 1:
-            raise ValueError("rate_hz > 0, window_step >= 0, teacher_chunk >= 1 and sample_steps >= 1 needed")
+        if self.rate_hz <= 0 or self.window_step < 0 or self.teacher_chunk < 1 or self.sample_steps < 1 \
+                or self.teacher_cache < 0:
+            raise ValueError("rate_hz > 0, window_step >= 0, teacher_chunk >= 1, sample_steps >= 1 and "
+                             "teacher_cache >= 0 needed")
+        if self.teacher_cache and self.augment:
+            raise ValueError("teacher_cache needs augment = false (augmented frames have no cached teacher)")
 
 
 def _decoder_module():
@@ -115,6 +124,7 @@ class DiffusionTask(TrainTask):
         self._order = permutation_order(len(dataset), config.seed) if dataset is not None else None
         self.draws = torch.Generator(device=model.device)
         self.draws.manual_seed(config.seed + 1 if rank == 0 else _rank_seed(config.seed, rank, 1))
+        self._cache: dict[tuple, torch.Tensor] = {}
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -136,13 +146,39 @@ class DiffusionTask(TrainTask):
         out = [self.vaegan.decode(self.vaegan.encode(frames[i:i + n])[0])[:, 0] for i in range(0, len(frames), n)]
         return torch.cat(out).reshape(b, t, h, w).to(self.model.device)
 
-    def windows(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """A batch of windows ``(B, delta + 1, H, W)`` -> ``x_true``, ``x_hat`` (teacher) and ``x_prev``."""
+    def windows(self, x: torch.Tensor, keys: list | None = None) -> dict[str, torch.Tensor]:
+        """A batch of windows ``(B, delta + 1, H, W)`` -> ``x_true``, ``x_hat`` (teacher) and ``x_prev``.
+        ``keys``: per window, the store frames of its last ``delta`` frames (for the teacher cache)."""
         x = x.to(self.model.device, torch.float32, non_blocking=True)
-        return {"x_true": x[:, 1:], "x_hat": self.teacher(x[:, 1:]), "x_prev": x[:, 0]}
+        x_hat = self.teacher(x[:, 1:]) if keys is None else self._cached_teacher(x[:, 1:], keys)
+        return {"x_true": x[:, 1:], "x_hat": x_hat, "x_prev": x[:, 0]}
+
+    def _cached_teacher(self, x: torch.Tensor, keys: list) -> torch.Tensor:
+        """:meth:`teacher` through the cache: the frames not cached yet in one VAE-GAN pass."""
+        b, t, h, w = x.shape
+        flat = [k for window in keys for k in window]
+        frames = x.reshape(b * t, h, w)
+        missing = [i for i, k in enumerate(flat) if k not in self._cache]
+        if missing:
+            new = self.teacher(frames[missing][None])[0]
+            for i, f in zip(missing, new):
+                if len(self._cache) < self.config.teacher_cache:
+                    self._cache[flat[i]] = f.cpu()
+        got = dict(zip(missing, new)) if missing else {}
+        out = [got[i] if i in got else self._cache[k].to(x.device) for i, k in enumerate(flat)]
+        return torch.stack(out).reshape(b, t, h, w)
+
+    def _frame_keys(self, positions: np.ndarray) -> list:
+        """Per stream position: ``(store, scene, store frame)`` of the window's last ``delta`` frames."""
+        n = len(self.dataset)
+        out = []
+        for p in positions:
+            w = self.dataset.windows[int(self.epoch_order(int(p) // n)[int(p) % n])]
+            out.append([(w.store, w.scene, w.start + j * w.stride) for j in range(1, self.dataset.length)])
+        return out
 
     def to_device(self, batch: torch.Tensor, step: int, micro: int, positions: np.ndarray) -> dict:
-        return self.windows(batch)
+        return self.windows(batch, self._frame_keys(positions) if self.config.teacher_cache else None)
 
     def optimizers(self) -> dict[str, OptimizerSpec]:
         return {"model": OptimizerSpec(list(self.model.parameters()), self.config.lr, clip=self.config.grad_clip)}
@@ -271,7 +307,7 @@ def train_diffusion(vaegan_run: str | os.PathLike | None, data: str | os.PathLik
         if hw != (vs, vs) or teacher.config.in_channels != 1:
             raise ValueError(f"the store's grids are {hw}, the VAE-GAN {source} takes {teacher.config.in_channels} "
                              f"x {vs} x {vs} frames")
-        factor = 2 ** (len(m_cfg.block_out_channels) - 1)
+        factor = m_cfg.patch_size * 2 ** (len(m_cfg.block_out_channels) - 1)
         if hw[0] % factor or hw[1] % factor:
             raise ValueError(f"the store's grids are {hw}: the decoder's UNet needs sides divisible by {factor}")
         if state is None:
