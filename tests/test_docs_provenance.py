@@ -9,7 +9,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = ["docs/lopr.md", "docs/vaegan.md", "docs/conditioning.md", "docs/training.md", "docs/baselines.md",
-        "docs/online.md"]
+        "docs/online.md", "docs/diffusion.md"]
 NUMBER = re.compile(r"\|\s*[-+]?\d+\.\d+")
 #: a table's figures must be named within this many lines above it (its caption) or below it
 LOOK_BACK, LOOK_AHEAD = 12, 3
