@@ -14,3 +14,40 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def add_device_args(ap, threads: int = 2) -> None:
+    """The options every model benchmark takes: ``--json``, ``--threads``, ``--device``."""
+    ap.add_argument("--json", action="store_true", help="print one JSON object (and nothing else on stdout)")
+    ap.add_argument("--threads", type=int, default=threads, help=f"torch CPU threads (default {threads})")
+    ap.add_argument("--device", default="auto", help="auto (CPU, and CUDA when available) | cpu | cuda")
+
+
+def reporter(as_json: bool):
+    """Progress lines: to stderr when stdout carries the JSON object."""
+    import sys
+
+    return (lambda m: print(m, file=sys.stderr, flush=True)) if as_json else (lambda m: print(m, flush=True))
+
+
+def chosen_devices(choice: str) -> list:
+    """``auto``: the CPU, and CUDA when available; ``cpu``; ``cuda`` (exits when there is none)."""
+    import torch
+
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: CUDA is not available")
+    devices = [torch.device("cpu")] if choice in ("auto", "cpu") else []
+    if choice in ("auto", "cuda") and torch.cuda.is_available():
+        devices.append(torch.device("cuda"))
+    return devices
+
+
+def finish(out: dict, as_json: bool, say) -> dict:
+    """Print the JSON object (``--json``) or the goals line; return ``out``."""
+    import json
+
+    if as_json:
+        print(json.dumps(out, indent=2))
+    else:
+        say("goals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in out["goals"].items()))
+    return out

@@ -48,7 +48,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from _common import cpu_name  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
+from _common import add_device_args, chosen_devices, cpu_name, finish, reporter  # noqa: E402  (benchmarks/ on sys.path)
 from predict import _sync, count_gflop, matmul_gflops  # noqa: E402
 
 
@@ -161,8 +161,7 @@ def bench_device(device: torch.device, args, say) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--json", action="store_true", help="print one JSON object (and nothing else on stdout)")
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    add_device_args(ap)
     ap.add_argument("--size", default="paper", choices=("paper", "recipe", "tiny"))
     ap.add_argument("--few-steps", type=int, default=10, help="steps of the few-step sampler (default 10)")
     ap.add_argument("--few-sampler", default="ddim", choices=("ddim", "ddpm"))
@@ -170,15 +169,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--full-timed-steps", type=int, default=3,
                     help="steps of the full chain timed when running all of it would exceed --max-seconds")
     ap.add_argument("--max-seconds", type=float, default=900.0, help="longest full chain run end to end")
-    ap.add_argument("--device", default="auto", help="auto (CPU, and CUDA when available) | cpu | cuda")
     args = ap.parse_args(argv)
-    say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
+    say = reporter(args.json)
     torch.set_num_threads(args.threads)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda: CUDA is not available")
-    devices = [torch.device("cpu")] if args.device in ("auto", "cpu") else []
-    if args.device in ("auto", "cuda") and torch.cuda.is_available():
-        devices.append(torch.device("cuda"))
+    devices = chosen_devices(args.device)
     say(f"diffusion decoder benchmark: one refinement of 15 frames at batch 1, size {args.size}; torch "
         f"{torch.__version__}, CPU {cpu_name()} ({args.threads} threads)")
     results = {d.type: bench_device(d, args, say) for d in devices}
@@ -193,11 +187,7 @@ def main(argv=None) -> dict:
            "goals": goals, "results": results,
            "timed": "DiffusionDecoder.refine(x_hat (1, Delta, H, W), x_prev) inside inference_mode, random weights; "
                     "full: all train timesteps of DDPM (scaled from its first steps when full_extrapolated)"}
-    if args.json:
-        print(json.dumps(out, indent=2))
-    else:
-        say("goals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in goals.items()))
-    return out
+    return finish(out, args.json, say)
 
 
 if __name__ == "__main__":

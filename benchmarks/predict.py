@@ -50,7 +50,6 @@ one (``--vaegan paper``, 44.9 M parameters in the encoder + decoder), the tiny o
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import sys
@@ -64,7 +63,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-from _common import cpu_name  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
+from _common import add_device_args, chosen_devices, cpu_name, finish, reporter  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
 
 def vaegan_config(spec: str):
     from lopr_models.models.vaegan import VAEGANConfig
@@ -271,28 +270,20 @@ def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--json", action="store_true", help="print one JSON object (and nothing else on stdout)")
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    add_device_args(ap)
     ap.add_argument("--vaegan", default="paper", help="paper | tiny | a VAE-GAN checkpoint directory")
     ap.add_argument("--lopr", default="paper", choices=("paper", "tiny"),
                     help="the transformer's size: paper (default) or the lopr_tiny variant (smoke runs)")
     ap.add_argument("--runs", type=int, default=5, help="timed runs per case (after one warm-up)")
     ap.add_argument("--samples", type=int, default=10, help="K of the many-sample cases (default 10)")
     ap.add_argument("--max-seconds", type=float, default=30.0, help="stop a case's runs after this much time")
-    ap.add_argument("--device", default="auto", help="auto (CPU, and CUDA when available) | cpu | cuda")
     ap.add_argument("--conditioning", default="none", choices=sorted(CONDITIONING),
                     help="none | map_traj | all (maps, planned trajectory and six cameras; paper-size encoders)")
     args = ap.parse_args(argv)
-    say = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else (lambda m: print(m, flush=True))
+    say = reporter(args.json)
     torch.set_num_threads(args.threads)
     vae_cfg, vae_model = vaegan_config(args.vaegan)
-    devices = []
-    if args.device in ("auto", "cpu"):
-        devices.append(torch.device("cpu"))
-    if args.device in ("auto", "cuda") and torch.cuda.is_available():
-        devices.append(torch.device("cuda"))
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda: CUDA is not available")
+    devices = chosen_devices(args.device)
     say(f"LOPR forecast benchmark: 5 observed -> 15 predicted frames, batch 1, VAE-GAN {args.vaegan}, "
         f"conditioning {args.conditioning}; "
         f"torch {torch.__version__}, CPU {cpu_name()} ({args.threads} threads)")
@@ -320,11 +311,7 @@ def main(argv=None) -> dict:
            "timed": "model.predict(observed (1, 5, 128, 128), horizon=15, num_samples=K) inside inference_mode: "
                     "VAE-GAN encode of 5 frames + latent roll-out + VAE-GAN decode of 15 * K frames; "
                     "*_latent_hz: model.rollout on latents only; Hz = 1 / median wall time"}
-    if args.json:
-        print(json.dumps(out, indent=2))
-    else:
-        say("goals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in goals.items()))
-    return out
+    return finish(out, args.json, say)
 
 
 if __name__ == "__main__":
