@@ -18,7 +18,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from .spec import string_refs
+from .spec import load_recipe, string_refs
 
 __all__ = ["model_table_rows", "write_model_table"]
 
@@ -45,6 +45,16 @@ def _training(stage: dict | None, info: dict | None) -> dict:
     if summary.is_file():
         out["train_steps"] = json.loads(summary.read_text())["step"]
     return out
+
+
+def _stage_def(recipe: dict, name: str | None) -> dict:
+    """A stage's definition, following ``recipe_stage`` entries into the recipes they name (a model
+    taken from another recipe's run keeps its training budget in the table)."""
+    st = recipe["stages"].get(name, {}) if name else {}
+    while st.get("kind") == "recipe_stage":
+        other = load_recipe(Path(recipe["_path"]).parent / f"{st['recipe']}.json", recipe.get("_size", "full"))
+        st = other["stages"].get(st["stage"], {})
+    return st
 
 
 def _paired(paired: list[dict], a: str, b: str, horizon: int) -> dict | None:
@@ -77,12 +87,12 @@ def model_table_rows(recipe: dict, summary: dict, spec: dict) -> tuple[list[dict
                 # The stage that trained what this row adds: a refined model ("@lopr::diffusion=@decoder") is
                 # charged with its decoder's training, a plain one with its own.
                 trained = [n for n in (string_refs(src) if isinstance(src, str) else [])
-                           if recipe["stages"].get(n, {}).get("kind", "").startswith("train_")]
+                           if _stage_def(recipe, n).get("kind", "").startswith("train_")]
                 stage_name = trained[-1] if trained else None
                 rows[r["name"]] = {"model": r["name"], "stochastic": r["stochastic"], "K": r["samples"],
                                    "params_m": r.get("params_m"), "hz": r["hz"], "memory_mb": r["memory_mb"],
                                    "is_recon": r.get("is_recon"), "is_recon_sem": r.get("is_recon_sem"),
-                                   **_training(recipe["stages"].get(stage_name), stages.get(stage_name))}
+                                   **_training(_stage_def(recipe, stage_name), stages.get(stage_name))}
             row = rows[r["name"]]
             for h, m in sorted(r["horizons"].items(), key=lambda kv: int(kv[0])):
                 h = int(h)
