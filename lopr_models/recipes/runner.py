@@ -17,6 +17,22 @@ from .stages import run_stage
 __all__ = ["run_recipe"]
 
 
+def exit_with_parent(parent_pid: int, interval: float = 1.0) -> None:
+    """Pool-process initializer: end this stage process when the runner that started it is gone.
+
+    A killed ``lopr recipe run`` (Ctrl-C twice, ``kill``, a lost session) would otherwise leave its stage
+    processes training on, writing checkpoints into run directories that a restarted run is using.
+    A daemon thread polls the parent pid (portable, unlike Linux's ``PR_SET_PDEATHSIG``)."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(interval)
+        os._exit(70)                        # no cleanup: the stage's own files stay as a resume point
+
+    threading.Thread(target=watch, name="exit-with-runner", daemon=True).start()
+
+
 class _InProcess:
     """A stand-in for the process pool that runs each stage at once, in this process (``jobs=0``)."""
 
@@ -78,7 +94,8 @@ def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "ful
     t0 = time.perf_counter()
     import multiprocessing as mp
 
-    pool_cm = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) if jobs > 0 \
+    pool_cm = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
+                                  initargs=(os.getpid(),)) if jobs > 0 \
         else _InProcess()
     jobs = max(1, jobs)
     with pool_cm as pool:
