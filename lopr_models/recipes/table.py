@@ -77,7 +77,7 @@ def model_table_rows(recipe: dict, summary: dict, spec: dict) -> tuple[list[dict
     ref, against = spec.get("reference", "fixed_frame"), spec.get("against")
     rows: dict[str, dict] = {}
     horizons: list[int] = []
-    for ev_name in _evaluations(spec):
+    for ev_name in [e for e in _evaluations(spec) if e in stages]:
         ev = stages[ev_name]["output"]
         results = json.loads((Path(ev["results"]).parent / "results.json").read_text())["results"]
         models_of = recipe["stages"][ev_name]["models"]
@@ -138,7 +138,8 @@ def _verdicts(rows: list[dict], horizons: list[int], tag: str, name: str) -> lis
 def write_model_table(recipe: dict, summary: dict, out: Path) -> list[Path]:
     """``OUT/<file>.md`` and ``.csv`` for ``recipe["report"]["table"]``; returns the two paths."""
     spec = recipe["report"]["table"]
-    if not set(_evaluations(spec)) <= set(summary["stages"]):
+    missing = [e for e in _evaluations(spec) if e not in summary["stages"]]
+    if len(missing) == len(_evaluations(spec)):
         return []
     rows, horizons = model_table_rows(recipe, summary, spec)
     ref, against = spec.get("reference", "fixed_frame"), spec.get("against")
@@ -150,6 +151,8 @@ def write_model_table(recipe: dict, summary: dict, out: Path) -> list[Path]:
     head += ["IS_recon", "Hz", "Memory (MB)"]
     lines = [f"# {recipe.get('report', {}).get('title', recipe['name'])}", "",
              f"Recipe `{Path(recipe['_path']).name}` (size `{summary['size']}`). {recipe.get('about', '')}", "",
+             *([f"Not run yet: {', '.join(missing)} (this table covers the evaluations that are done).", ""]
+               if missing else []),
              "| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for r in rows:
         budget = f"{r['train_steps']} × {r['batch']}" if r.get("train_steps") is not None else "—"
