@@ -127,10 +127,11 @@ def test_diffusion_recipe_tiny_refines_lopr_and_reports_temporal_consistency(lop
     for name in ("lopr+ddpm_all", "lopr+ddim_5"):
         r = rows[name]
         assert r["train_steps"] == "2" and r["batch"] == "2" and r["K"] == "2", r    # the decoder's budget
-        assert float(r["tc_15"]) > 0 and float(r["tc_true_15"]) > 0 and r["d_against_15_n"] == "2"
+        assert float(r["tc_4"]) > 0 and float(r["tc_true_4"]) > 0 and r["d_against_4_n"] == "2"
+        assert float(r["is_8"]) > 0                                    # the second evaluation's horizon
     assert rows["lopr"]["train_steps"] == "2" and rows["fixed_frame"]["train_steps"] == ""
     md = (out / "diffusion_decoder.md").read_text()
-    assert "TC 5→15 (truth)" in md and md.count("\n| ") == len(rows) + 1
+    assert "TC 5→4 (truth)" in md and "TC 5→8 (truth)" in md and md.count("\n| ") == len(rows) + 1
     paired = json.loads((out / "eval_15" / "paired.json").read_text())
     assert {"a": "lopr+ddim_5", "b": "lopr+ddpm_all"}.items() <= next(
         p for p in paired if p["a"] == "lopr+ddim_5" and p["b"] == "lopr+ddpm_all").items()
