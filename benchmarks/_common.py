@@ -51,3 +51,26 @@ def finish(out: dict, as_json: bool, say) -> dict:
     else:
         say("goals: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in out["goals"].items()))
     return out
+
+
+def peak_memory_mb(module, device, call, cpu_call=None, input_bytes: int = 0) -> float:
+    """Peak memory (MiB) of ``call()``: on CUDA ``torch.cuda.max_memory_allocated`` over the call; on
+    the CPU the module's weights and buffers plus ``input_bytes`` plus the peak growth of the resident
+    set size during ``cpu_call()`` (default ``call``; a caller passes one step of a loop whose steps run
+    one after another). NaN where the resident set cannot be read."""
+    import math
+
+    import torch
+
+    from lopr_models.evaluation.profiling import _cpu_peak_growth
+
+    with torch.inference_mode():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+            torch.cuda.reset_peak_memory_stats(device)
+            call()
+            torch.cuda.synchronize(device)
+            return torch.cuda.max_memory_allocated(device) / 2 ** 20
+        static = sum(t.numel() * t.element_size() for t in list(module.parameters()) + list(module.buffers()))
+        growth = _cpu_peak_growth(cpu_call or call)
+    return math.nan if growth is None else (static + input_bytes + growth) / 2 ** 20

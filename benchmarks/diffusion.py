@@ -14,8 +14,8 @@ depend on the values):
   warm-up step;
 * ``full``: the full DDPM chain (``num_train_timesteps`` steps, 1000 at paper size). When the chain
   would take longer than ``--max-seconds`` (paper size on a CPU: hours) the benchmark times its first
-  ``--full-timed-steps`` steps (the same UNet call and ``DDPMScheduler.step`` that ``refine`` runs
-  at every step) and scales by the step count; ``full_extrapolated`` says which. Each step costs the
+  ``--full-timed-steps`` steps (``refine(..., max_steps=n)``: the same code stopped early) and scales
+  by the step count; ``full_extrapolated`` says which. Each step costs the
   same, so the scaling is exact up to timing noise.
 * ``speedup = full_seconds / few_seconds``.
 
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -48,7 +47,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from _common import add_device_args, chosen_devices, cpu_name, finish, reporter  # noqa: E402  (benchmarks/ on sys.path)
+from _common import add_device_args, chosen_devices, cpu_name, finish, peak_memory_mb, reporter  # noqa: E402  (benchmarks/ on sys.path)
 from predict import _sync, count_gflop, matmul_gflops  # noqa: E402
 
 
@@ -78,21 +77,12 @@ def _timed(fn, device, runs: int) -> list[float]:
 
 
 def _memory_mb(dec, x_hat, x_prev, few_steps: int, sampler: str, device) -> float:
-    from lopr_models.evaluation.profiling import _cpu_peak_growth
-
     g = torch.Generator(device=device).manual_seed(0)
     with torch.inference_mode():
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-            torch.cuda.reset_peak_memory_stats(device)
-            dec.refine(x_hat, x_prev, steps=few_steps, sampler=sampler, generator=g)
-            torch.cuda.synchronize(device)
-            return torch.cuda.max_memory_allocated(device) / 2 ** 20
         cond = dec._condition(x_hat, x_prev)
-        static = sum(t.numel() * t.element_size() for t in list(dec.parameters()) + list(dec.buffers()))
-        static += x_hat.numel() * x_hat.element_size() * 4          # inputs, noisy frames, conditioning
-        growth = _cpu_peak_growth(lambda: dec.denoise(x_hat, 0, cond))
-    return math.nan if growth is None else (static + growth) / 2 ** 20
+    window_bytes = x_hat.numel() * x_hat.element_size() * 4        # inputs, noisy frames, conditioning
+    return peak_memory_mb(dec, device, lambda: dec.refine(x_hat, x_prev, steps=few_steps, sampler=sampler, generator=g),
+                          cpu_call=lambda: dec.denoise(x_hat, 0, cond), input_bytes=window_bytes)
 
 
 def bench_device(device: torch.device, args, say) -> dict:
@@ -133,13 +123,9 @@ def bench_device(device: torch.device, args, say) -> dict:
             res["full_extrapolated"], res["full_timed_steps"] = False, full_steps
         else:
             n = max(1, min(args.full_timed_steps, full_steps))
-            sched = dec.make_scheduler("ddpm")
-            sched.set_timesteps(full_steps, device=device)
-            g = torch.Generator().manual_seed(0)
-            x = torch.randn(x_hat.shape, generator=g).to(device)
             t0 = time.perf_counter()
-            for t in sched.timesteps[:n]:                             # refine's loop, its first n steps
-                x = sched.step(dec.denoise(x, t, cond), t, x, generator=g).prev_sample
+            dec.refine(x_hat, x_prev, steps=None, sampler="ddpm", generator=torch.Generator().manual_seed(0),
+                       max_steps=n)
             _sync(device)
             res["full_seconds"] = (time.perf_counter() - t0) / n * full_steps
             res["full_extrapolated"], res["full_timed_steps"] = True, n

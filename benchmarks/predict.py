@@ -50,7 +50,6 @@ one (``--vaegan paper``, 44.9 M parameters in the encoder + decoder), the tiny o
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 import time
@@ -63,7 +62,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-from _common import add_device_args, chosen_devices, cpu_name, finish, reporter  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
+from _common import add_device_args, chosen_devices, cpu_name, finish, peak_memory_mb, reporter  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
 
 def vaegan_config(spec: str):
     from lopr_models.models.vaegan import VAEGANConfig
@@ -129,22 +128,11 @@ def time_call(fn, device, runs: int, max_seconds: float) -> dict:
 
 
 def memory_mb(model, obs, k: int, cond, device) -> float:
-    from lopr_models.evaluation.profiling import _cpu_peak_growth
-
     g = torch.Generator(device=device).manual_seed(0)
     with torch.inference_mode():
-        model.predict(obs, 15, k, conditioning=cond, generator=g)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-            torch.cuda.reset_peak_memory_stats(device)
-            out = model.predict(obs, 15, k, conditioning=cond, generator=g)
-            torch.cuda.synchronize(device)
-            del out
-            return torch.cuda.max_memory_allocated(device) / 2 ** 20
-        static = sum(t.numel() * t.element_size() for t in list(model.parameters()) + list(model.buffers()))
-        static += obs.numel() * obs.element_size()
-        growth = _cpu_peak_growth(lambda: model.predict(obs, 15, k, conditioning=cond, generator=g))
-    return math.nan if growth is None else (static + growth) / 2 ** 20
+        model.predict(obs, 15, k, conditioning=cond, generator=g)          # warm-up
+    return peak_memory_mb(model, device, lambda: model.predict(obs, 15, k, conditioning=cond, generator=g),
+                          input_bytes=obs.numel() * obs.element_size())
 
 
 def conditioning_inputs(name: str, device) -> dict:

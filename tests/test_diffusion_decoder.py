@@ -125,6 +125,8 @@ def test_full_count_equals_ddpm(model):
     assert ts0 == ts_full
     _, ts5 = model.refine(x_hat, x_prev, steps=5, sampler="ddim", generator=gen(5), return_timesteps=True)
     assert ts5 == [49, 39, 29, 19, 9]
+    _, ts_first = model.refine(x_hat, x_prev, sampler="ddpm", generator=gen(5), return_timesteps=True, max_steps=3)
+    assert ts_first == ts_full[:3]                               # the benchmark's truncated full chain
 
 
 def test_windows_condition_on_last_observation(model):

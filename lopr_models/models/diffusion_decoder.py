@@ -180,14 +180,17 @@ class DiffusionDecoder(nn.Module):
 
     @torch.no_grad()
     def refine(self, x_hat: Tensor, x_prev: Tensor, steps: int | None = None, sampler: str = "ddpm",
-               generator: torch.Generator | None = None, eta: float = 0.0, return_timesteps: bool = False):
+               generator: torch.Generator | None = None, eta: float = 0.0, return_timesteps: bool = False,
+               max_steps: int | None = None):
         """Sample refined frames ``(B, Delta, H, W)`` in ``[0, 1]`` given the single-frame decodings
         ``x_hat`` ``(B, Delta, H, W)`` and the preceding frame ``x_prev`` ``(B, H, W)``.
 
         ``steps``: denoising steps (``None``: all train timesteps); ``sampler``: ``"ddpm"`` (ancestral;
         a subset of timesteps when ``steps`` is smaller) or ``"ddim"`` (``eta``: 0 deterministic, 1 the
         DDPM variance). Runs in eval mode (no dropout) and restores the training flag. With
-        ``return_timesteps`` also returns the list of timesteps visited."""
+        ``return_timesteps`` also returns the list of timesteps visited. ``max_steps`` stops after the
+        first ``max_steps`` timesteps of that schedule and returns the partly denoised frames: the
+        benchmark times the first steps of a chain too long to run to the end."""
         cond = self._condition(x_hat, x_prev)
         n = self.config.num_train_timesteps if steps is None else int(steps)
         if not 1 <= n <= self.config.num_train_timesteps:
@@ -201,7 +204,7 @@ class DiffusionDecoder(nn.Module):
         try:
             x = self._randn(x_hat.shape, generator)            # init_noise_sigma is 1 for both schedulers
             visited = []
-            for t in scheduler.timesteps:
+            for t in scheduler.timesteps[:max_steps]:
                 out = self.denoise(x, t, cond)
                 kw = dict(eta=eta, use_clipped_model_output=True) if sampler == "ddim" else {}
                 x = scheduler.step(out, t, x, generator=generator, **kw).prev_sample
