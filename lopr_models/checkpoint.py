@@ -416,8 +416,10 @@ def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
     :class:`UnknownModelError` naming the three accepted forms otherwise."""
     base, sep, options = str(spec).partition("::")
     if sep:                     # a forecast refined by a diffusion decoder (load_model)
+        from .extras import diffusion_decoder_module
         from .models.refined import parse_refinement, refined_label
         cfg = parse_refinement(options)
+        diffusion_decoder_module()                  # a missing extra fails here, before any data is read
         if not Path(cfg.decoder).exists():
             raise FileNotFoundError(f"diffusion decoder {cfg.decoder} does not exist (in model spec {str(spec)!r})")
         label, source = describe_model(base)
@@ -445,9 +447,10 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
 
     base, sep, options = str(spec).partition("::")
     if sep:                     # "RUN::diffusion=DECODER&sampler=ddim&steps=10": refined by the diffusion decoder
-        from .models import diffusion_decoder          # registers the decoder (diffusers: an optional extra)
+        from .extras import diffusion_decoder_module
         from .models.refined import DiffusionRefined, parse_refinement
         cfg = parse_refinement(options)
+        diffusion_decoder = diffusion_decoder_module()         # registers the decoder (diffusers: an optional extra)
         decoder = load_checkpoint(resolve_checkpoint(Path(cfg.decoder)), device=device, weights=weights)
         if not isinstance(decoder, diffusion_decoder.DiffusionDecoder):
             raise ValueError(f"{cfg.decoder} holds a {type(decoder).__name__}, not a diffusion decoder")

@@ -57,3 +57,21 @@ def test_the_refinement_options_and_their_errors(decoder_dir):
         CK.describe_model("prednet_tiny::diffusion=/nowhere")
     with pytest.raises(ValueError, match="not a diffusion decoder"):
         CK.load_model(f"prednet_tiny::diffusion={CK.save_checkpoint(CK.load_model('prednet_tiny'), decoder_dir.parent / 'p')}")
+
+
+@pytest.mark.parametrize("command", ["eval", "predict"])
+def test_a_missing_diffusers_is_a_one_line_error(command, decoder_dir, synth_store, tmp_path):
+    """Without the 'diffusion' extra, a refined spec fails before any data is read, in one line that
+    names the extra (not an internal error with a traceback)."""
+    import subprocess
+    import sys
+
+    spec = f"fixed_frame::diffusion={decoder_dir}&sampler=ddim&steps=2"
+    args = (["eval", "--data", str(synth_store), "--models", spec, "--out", str(tmp_path / "ev")] if command == "eval"
+            else ["predict", "--data", str(synth_store), "--scene", "any", "--model", spec, "--out", str(tmp_path / "p.gif")])
+    code = ("import sys; sys.modules['diffusers'] = None; sys.argv = ['lopr'] + sys.argv[1:]; "
+            "from lopr_models.cli import main; main()")
+    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr
+    assert "pip install 'ogmkit[diffusion]'" in r.stderr

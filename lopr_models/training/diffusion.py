@@ -74,12 +74,9 @@ class DiffusionTrainConfig(EngineConfig):
 
 
 def _decoder_module():
-    try:
-        from ..models import diffusion_decoder
-    except ImportError as e:             # diffusers is an optional extra
-        raise RuntimeError(f"the diffusion decoder needs diffusers ({e}); install the 'diffusion' extra "
-                           "(pip install 'ogmkit[diffusion]')") from None
-    return diffusion_decoder
+    from ..extras import diffusion_decoder_module
+
+    return diffusion_decoder_module()
 
 
 def load_diffusion_decoder(path: str | os.PathLike, device: Any = "cpu", weights: str = "auto"):
