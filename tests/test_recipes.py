@@ -110,7 +110,7 @@ def test_table2_tiny_trains_every_baseline_and_writes_one_row_per_model(lopr_rec
     assert (pub / "results.md").is_file()
 
 
-@pytest.mark.slow       # 1-6 min: two evaluations of five models, three of them running a denoiser chain
+@pytest.mark.slow       # ~40 s (+ the shared Table 2 tiny run): two evaluations of five models, three with a denoiser chain
 def test_diffusion_recipe_tiny_refines_lopr_and_reports_temporal_consistency(lopr_recipe_run, synth_store, tmp_path):
     """The diffusion-decoder recipe at its tiny size on Table 2's stages (given): a train_diffusion stage,
     model specs with stage references in their options (@lopr::diffusion=@diffusion&...), one table
