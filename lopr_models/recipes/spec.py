@@ -76,9 +76,10 @@ def refs(obj: Any) -> set[str]:
 
 
 def resolve(obj: Any, outputs: Mapping[str, Any]) -> Any:
-    if isinstance(obj, str) and obj.startswith("@") and _REF.fullmatch(obj) and not _REF.fullmatch(obj).group(2):
-        return outputs[obj[1:]]                     # a whole-string reference keeps its output's type
     if isinstance(obj, str):
+        whole = _REF.fullmatch(obj)
+        if whole and not whole.group(2):
+            return outputs[whole.group(1)]          # a whole-string reference keeps its output's type
         return _REF.sub(lambda m: f"{outputs[m.group(1)]}{m.group(2)}", obj)
     if isinstance(obj, dict):
         return {k: resolve(v, outputs) for k, v in obj.items()}
