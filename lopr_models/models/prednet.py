@@ -179,6 +179,44 @@ def error_units(a: Tensor, ahat: Tensor) -> Tensor:
     return torch.cat([F.relu(a - ahat), F.relu(ahat - a)], dim=1)
 
 
+def check_windows(observed: Tensor, future: Tensor) -> None:
+    """``observed`` ``(B, T_O, H, W)`` and ``future`` ``(B, T_F, H, W)``, each with a frame, agree."""
+    if observed.ndim != 4 or future.ndim != 4 or observed.shape[0] != future.shape[0] \
+            or observed.shape[2:] != future.shape[2:]:
+        raise ValueError(f"observed (B, T_O, H, W) and future (B, T_F, H, W) must agree, got "
+                         f"{tuple(observed.shape)} and {tuple(future.shape)}")
+    if observed.shape[1] < 1 or future.shape[1] < 1:
+        raise ValueError("training_losses needs at least one observed and one future frame")
+
+
+def soft_bce(preds: Tensor, future: Tensor) -> tuple[Tensor, Tensor]:
+    """The binary cross-entropy of forecast probabilities ``preds`` against the true frames ``future``
+    as soft targets, per cell, and its excess over the targets' mean binary entropy (detached: the KL
+    divergence of the forecast from the truth, 0 for an exact forecast; soft targets give BCE a floor
+    that is not zero)."""
+    p = BCE_EPS + (1 - 2 * BCE_EPS) * preds
+    target = future.to(p.dtype)
+    bce = F.binary_cross_entropy(p, target)
+    with torch.no_grad():
+        t = target.clamp(BCE_EPS, 1 - BCE_EPS)
+        entropy = -(target * t.log() + (1 - target) * (1 - t).log()).mean()
+    return bce, bce.detach() - entropy
+
+
+def single_channel(x: Tensor, channels: int, model: str, what: str, frames_api: str) -> Tensor:
+    """``(B, T, H, W)`` L-OGMs as the ``(B, T, 1, H, W)`` frames of a model with ``channels`` input
+    channels; a one-line error naming ``frames_api`` (the model's multi-channel entry) otherwise."""
+    if channels != 1:
+        raise ValueError(f"{model} has {channels} input channels; {what} takes (B, T, H, W) "
+                         f"single-channel L-OGMs (use {frames_api} with (B, T, C, H, W))")
+    return x[:, :, None]
+
+
+def repeat_samples(forecast: Tensor, num_samples: int) -> Tensor:
+    """A deterministic forecast ``(B, T, H, W)`` as ``num_samples`` identical samples ``(B, K, T, H, W)``."""
+    return forecast[:, None].expand(-1, num_samples, -1, -1, -1).clone()
+
+
 class _State(NamedTuple):
     """The recurrent state after a step: per layer R, the ConvLSTM cells C and the errors E; and
     Ahat_0 (what the next step reads when it extrapolates)."""
@@ -308,15 +346,11 @@ class PredNet(Predictor):
         return preds
 
     def _single_channel(self, x: Tensor, what: str) -> Tensor:
-        if self.config.channels != 1:
-            raise ValueError(f"PredNet has {self.config.channels} input channels; {what} takes (B, T, H, W) "
-                             "single-channel L-OGMs (use unroll / forecast with (B, T, C, H, W))")
-        return x[:, :, None]
+        return single_channel(x, self.config.channels, "PredNet", what, "unroll / forecast")
 
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:
-        p = self.forecast(self._single_channel(observed, "predict"), horizon)[:, :, 0]
-        return p[:, None].expand(-1, num_samples, -1, -1, -1).clone()
+        return repeat_samples(self.forecast(self._single_channel(observed, "predict"), horizon)[:, :, 0], num_samples)
 
     # ---------------------------------------------------------------------------------- training
     def time_weights(self, steps: int, device=None) -> Tensor:
@@ -351,12 +385,7 @@ class PredNet(Predictor):
         entropy of the targets, i.e. the KL divergence of the forecast from the truth: soft targets
         give BCE a floor that is not zero, the excess goes to zero when the forecast is exact.
         """
-        if observed.ndim != 4 or future.ndim != 4 or observed.shape[0] != future.shape[0] \
-                or observed.shape[2:] != future.shape[2:]:
-            raise ValueError(f"observed (B, T_O, H, W) and future (B, T_F, H, W) must agree, got "
-                             f"{tuple(observed.shape)} and {tuple(future.shape)}")
-        if observed.shape[1] < 1 or future.shape[1] < 1:
-            raise ValueError("training_losses needs at least one observed and one future frame")
+        check_windows(observed, future)
         cfg = self.config
         obs, fut = self._single_channel(observed, "training_losses"), self._single_channel(future, "training_losses")
         t_o, t_f = obs.shape[1], fut.shape[1]
@@ -366,12 +395,6 @@ class PredNet(Predictor):
         layer_w = per_step.new_tensor(cfg.layer_loss_weights)
         errors = ((per_step * layer_w).sum(-1) * self.time_weights(t_o + t_f, per_step.device)).sum(-1).mean()
         preds, _, _ = self.unroll(None, t_f, state, errors_of_last=False)  # (B, T_F, 1, H, W)
-        p = BCE_EPS + (1 - 2 * BCE_EPS) * preds[:, :, 0]
-        target = future.to(p.dtype)
-        frames = F.binary_cross_entropy(p, target)
-        with torch.no_grad():
-            t = target.clamp(BCE_EPS, 1 - BCE_EPS)
-            entropy = -(target * t.log() + (1 - target) * (1 - t).log()).mean()
+        frames, excess = soft_bce(preds[:, :, 0], future)
         loss = cfg.errors_weight * errors + cfg.frames_weight * frames
-        return {"loss": loss, "errors": errors.detach(), "frames": frames.detach(),
-                "frames_excess": frames.detach() - entropy}
+        return {"loss": loss, "errors": errors.detach(), "frames": frames.detach(), "frames_excess": excess}

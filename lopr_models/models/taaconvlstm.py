@@ -77,7 +77,7 @@ from torch import Tensor, nn
 
 from ..registry import register_model
 from .base import Predictor
-from .prednet import BCE_EPS, error_units
+from .prednet import check_windows, error_units, repeat_samples, single_channel, soft_bce
 
 __all__ = ["TAAConvLSTMConfig", "TAAConvLSTM", "TemporalAttention", "TAAConvLSTMCell"]
 
@@ -377,15 +377,11 @@ class TAAConvLSTM(Predictor):
         return torch.stack(preds, 1), state
 
     def _single_channel(self, x: Tensor, what: str) -> Tensor:
-        if self.config.channels != 1:
-            raise ValueError(f"TAAConvLSTM has {self.config.channels} input channels; {what} takes (B, T, H, W) "
-                             "single-channel L-OGMs (use rollout with (B, T, C, H, W))")
-        return x[:, :, None]
+        return single_channel(x, self.config.channels, "TAAConvLSTM", what, "rollout")
 
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:
-        p = self.rollout(self._single_channel(observed, "predict"), horizon)[0][:, :, 0]
-        return p[:, None].expand(-1, num_samples, -1, -1, -1).clone()
+        return repeat_samples(self.rollout(self._single_channel(observed, "predict"), horizon)[0][:, :, 0], num_samples)
 
     # ---------------------------------------------------------------------------------- training
     def training_losses(self, observed: Tensor, future: Tensor, step: int,
@@ -396,17 +392,7 @@ class TAAConvLSTM(Predictor):
         against the future frames as soft targets, per cell (``"loss"``); ``step`` and ``generator``
         are unused. ``"frames_excess"`` (logged) is that BCE minus the mean binary entropy of the
         targets (the KL divergence from the truth; 0 for an exact forecast), as in :mod:`.prednet`."""
-        if observed.ndim != 4 or future.ndim != 4 or observed.shape[0] != future.shape[0] \
-                or observed.shape[2:] != future.shape[2:]:
-            raise ValueError(f"observed (B, T_O, H, W) and future (B, T_F, H, W) must agree, got "
-                             f"{tuple(observed.shape)} and {tuple(future.shape)}")
-        if observed.shape[1] < 1 or future.shape[1] < 1:
-            raise ValueError("training_losses needs at least one observed and one future frame")
+        check_windows(observed, future)
         preds, _ = self.rollout(self._single_channel(observed, "training_losses"), future.shape[1])
-        p = BCE_EPS + (1 - 2 * BCE_EPS) * preds[:, :, 0]
-        target = future.to(p.dtype)
-        loss = F.binary_cross_entropy(p, target)
-        with torch.no_grad():
-            t = target.clamp(BCE_EPS, 1 - BCE_EPS)
-            entropy = -(target * t.log() + (1 - target) * (1 - t).log()).mean()
-        return {"loss": loss, "frames_excess": loss.detach() - entropy}
+        loss, excess = soft_bce(preds[:, :, 0], future)
+        return {"loss": loss, "frames_excess": excess}
