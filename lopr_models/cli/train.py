@@ -46,6 +46,22 @@ def _log(message: str) -> None:
     typer.echo(message, err=True)
 
 
+def _check_paths(stores: list[Path], config: Path | None, latents: Path | None = None) -> None:
+    for p in stores:
+        if not p.exists():
+            fail(f"store {p} does not exist")
+    if latents is not None and not latents.exists():
+        fail(f"latent store {latents} does not exist")
+    if config is not None and not config.is_file():
+        fail(f"config file {config} does not exist")
+
+
+def _engine_args(device, steps, resume, split, scene, quiet, stop_after, workers, sets) -> dict[str, Any]:
+    """The keyword arguments every trainer of the shared engine takes, from the shared options."""
+    return dict(device=device, steps=steps, resume=resume, split=split, scenes=scene or None, progress=not quiet,
+                log=_log, stop_after=stop_after, train_overrides=_overrides(workers, sets))
+
+
 @train_app.command("vaegan")
 def vaegan(
     data: Annotated[list[Path], typer.Option("--data", help="L-OGM store(s) to train on (repeat for several).")],
@@ -69,16 +85,10 @@ def vaegan(
     """Train the VAE-GAN that defines LOPR's latent space (resumable; see docs/vaegan.md)."""
     from ..training import train_vaegan
 
-    for p in data:
-        if not p.exists():
-            fail(f"store {p} does not exist")
-    if config is not None and not config.is_file():
-        fail(f"config file {config} does not exist")
-    _run(lambda: train_vaegan([str(p) for p in data], out, config, device=device, steps=steps, resume=resume,
-                              split=split, scenes=scene or None,
-                              lpips_weights=str(lpips_weights) if lpips_weights else None,
-                              progress=not quiet, log=_log, stop_after=stop_after,
-                              train_overrides=_overrides(workers, set_)))
+    _check_paths(data, config)
+    args = _engine_args(device, steps, resume, split, scene, quiet, stop_after, workers, set_)
+    _run(lambda: train_vaegan([str(p) for p in data], out, config,
+                              lpips_weights=str(lpips_weights) if lpips_weights else None, **args))
 
 
 @train_app.command("lopr")
@@ -107,15 +117,9 @@ def lopr(
     """Train LOPR, the stochastic latent transformer, on VAE-GAN latents (resumable; see docs/lopr.md)."""
     from ..training import train_lopr
 
-    if not data.exists():
-        fail(f"store {data} does not exist")
-    if latents is not None and not latents.exists():
-        fail(f"latent store {latents} does not exist")
-    if config is not None and not config.is_file():
-        fail(f"config file {config} does not exist")
-    _run(lambda: train_lopr(data, latents, vaegan, out, config, device=device, steps=steps, resume=resume,
-                            split=split, scenes=scene or None, progress=not quiet, log=_log,
-                            stop_after=stop_after, train_overrides=_overrides(workers, set_)))
+    _check_paths([data], config, latents)
+    args = _engine_args(device, steps, resume, split, scene, quiet, stop_after, workers, set_)
+    _run(lambda: train_lopr(data, latents, vaegan, out, config, **args))
 
 
 @train_app.command("baseline")
@@ -140,13 +144,9 @@ def baseline(
     """Train a frame-space baseline (SimVP, ...) on L-OGM windows through the engine (resumable; docs/baselines.md)."""
     from ..training.baselines import train_baseline
 
-    if not data.exists():
-        fail(f"store {data} does not exist")
-    if config is not None and not config.is_file():
-        fail(f"config file {config} does not exist")
-    _run(lambda: train_baseline(model, data, out, config, device=device, steps=steps, resume=resume, split=split,
-                                scenes=scene or None, progress=not quiet, log=_log, stop_after=stop_after,
-                                train_overrides=_overrides(workers, set_)))
+    _check_paths([data], config)
+    args = _engine_args(device, steps, resume, split, scene, quiet, stop_after, workers, set_)
+    _run(lambda: train_baseline(model, data, out, config, **args))
 
 
 @train_app.command("diffusion")
@@ -172,18 +172,15 @@ def diffusion(
     quiet: QuietOption = False,
 ):
     """Train LOPR's diffusion batch decoder on a frozen VAE-GAN's decodings (resumable; docs/diffusion.md)."""
+    from ..extras import MissingExtraError, diffusion_decoder_module
     from ..training.diffusion import PRESETS, train_diffusion
 
     try:
-        import diffusers  # noqa: F401
-    except ImportError as e:
-        fail(f"lopr train diffusion needs diffusers ({e}); install the 'diffusion' extra")
-    if not data.exists():
-        fail(f"store {data} does not exist")
-    if config is not None and not config.is_file():
-        fail(f"config file {config} does not exist")
+        diffusion_decoder_module()
+    except MissingExtraError as e:
+        fail(str(e))
+    _check_paths([data], config)
     if model_config is not None and model_config not in PRESETS:
         fail(f"--model-config must be one of {', '.join(PRESETS)}, got {model_config!r}")
-    _run(lambda: train_diffusion(vaegan, data, out, config, model_config=model_config, device=device, steps=steps,
-                                 resume=resume, split=split, scenes=scene or None, progress=not quiet, log=_log,
-                                 stop_after=stop_after, train_overrides=_overrides(workers, set_)))
+    args = _engine_args(device, steps, resume, split, scene, quiet, stop_after, workers, set_)
+    _run(lambda: train_diffusion(vaegan, data, out, config, model_config=model_config, **args))
