@@ -79,21 +79,18 @@ class WindowOGMBatches:
         return torch.stack(out)
 
 
-class BaselineTask(TrainTask):
-    """A baseline's engine plug-in: one phase, the model's own ``training_losses``."""
+class WindowTask(TrainTask):
+    """What every task trained on L-OGM windows shares: a seeded, resumable epoch order over the
+    windows of an :class:`~lopr_models.data.OGMSequenceDataset`, their batches fetched by
+    :class:`WindowOGMBatches`, and ``draws``, the task's generator (seeded per rank)."""
 
-    kind = "baseline"
-
-    def __init__(self, model, config: BaselineTrainConfig, dataset, rank: int = 0):
+    def _windows(self, dataset, seed: int, rank: int) -> None:
         from ..data.samplers import permutation_order
 
-        self.model, self.config, self.dataset = model, config, dataset
-        self.terms = tuple(t for t in getattr(model, "training_terms", ()) if t != "loss")
-        self.csv_fields = ("total",) + self.terms + ("grad_norm",)
-        self.progress_keys = ("total",) + self.terms[:2]
-        self._order = permutation_order(len(dataset), config.seed)
-        self.draws = torch.Generator(device=model.device)
-        self.draws.manual_seed(config.seed + 1 if rank == 0 else _rank_seed(config.seed, rank, 1))
+        self.dataset = dataset
+        self._order = permutation_order(len(dataset), seed) if dataset is not None else None
+        self.draws = torch.Generator(device=self.model.device)
+        self.draws.manual_seed(seed + 1 if rank == 0 else _rank_seed(seed, rank, 1))
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -103,6 +100,19 @@ class BaselineTask(TrainTask):
 
     def fetcher(self):
         return WindowOGMBatches(self.dataset)
+
+
+class BaselineTask(WindowTask):
+    """A baseline's engine plug-in: one phase, the model's own ``training_losses``."""
+
+    kind = "baseline"
+
+    def __init__(self, model, config: BaselineTrainConfig, dataset, rank: int = 0):
+        self.model, self.config = model, config
+        self.terms = tuple(t for t in getattr(model, "training_terms", ()) if t != "loss")
+        self.csv_fields = ("total",) + self.terms + ("grad_norm",)
+        self.progress_keys = ("total",) + self.terms[:2]
+        self._windows(dataset, config.seed, rank)
 
     def to_device(self, batch: torch.Tensor, step: int, micro: int, positions: np.ndarray) -> torch.Tensor:
         return batch.to(self.model.device, torch.float32, non_blocking=True)

@@ -35,7 +35,8 @@ from ..registry import check_config, config_from_dict, config_to_dict
 from .config import ConfigError, ConfigMismatch, EngineConfig, apply_overrides, config_diff, read_config_file, \
     resume_diff, section, state_config
 from .config import train_config as build_train_config
-from .engine import OptimizerSpec, Phase, Trainer, TrainTask
+from .baselines import WindowTask
+from .engine import OptimizerSpec, Phase, Trainer
 from .rng import seed_everything
 from .vaegan import _overrides, _rank_seed, _write_run_info
 
@@ -105,7 +106,7 @@ def _load_teacher(spec: str | os.PathLike, device) -> tuple[Any, str]:
     return model.eval(), source
 
 
-class DiffusionTask(TrainTask):
+class DiffusionTask(WindowTask):
     """The diffusion decoder's engine plug-in: one phase, DDPM noise MSE against VAE-GAN teacher frames."""
 
     kind = "diffusion"
@@ -115,24 +116,9 @@ class DiffusionTask(TrainTask):
     def __init__(self, model, vaegan, config: DiffusionTrainConfig, dataset=None, rank: int = 0):
         """``dataset``: the :class:`~lopr_models.data.OGMSequenceDataset` of ``delta + 1``-frame windows
         (None for :meth:`Trainer.step_batch` on batches you give)."""
-        from ..data.samplers import permutation_order
-
-        self.model, self.vaegan, self.config, self.dataset = model, vaegan, config, dataset
-        self._order = permutation_order(len(dataset), config.seed) if dataset is not None else None
-        self.draws = torch.Generator(device=model.device)
-        self.draws.manual_seed(config.seed + 1 if rank == 0 else _rank_seed(config.seed, rank, 1))
+        self.model, self.vaegan, self.config = model, vaegan, config
+        self._windows(dataset, config.seed, rank)
         self._cache: dict[tuple, torch.Tensor] = {}
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def epoch_order(self, epoch: int) -> np.ndarray:
-        return self._order(epoch)
-
-    def fetcher(self):
-        from .baselines import WindowOGMBatches
-
-        return WindowOGMBatches(self.dataset)
 
     @torch.no_grad()
     def teacher(self, x: torch.Tensor) -> torch.Tensor:
