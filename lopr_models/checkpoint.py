@@ -415,6 +415,13 @@ def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
     "registry")``; a checkpoint or run directory ``("model:step_N", checkpoint path)``. Raises
     :class:`UnknownModelError` naming the three accepted forms otherwise."""
     base, sep, options = str(spec).partition("::")
+    if sep and options.startswith("ego="):       # run in the last observed ego frame (load_model)
+        from .models.ego_warp import parse_ego_option
+
+        motion = parse_ego_option(options)
+        label, source = describe_model(base)
+        tag = "cv" if motion == "constant_velocity" else "plan"
+        return f"{label}+ego:{tag}", f"{base if source == 'registry' else source}::{options}"
     if sep:                     # a forecast refined by a diffusion decoder (load_model)
         from .extras import diffusion_decoder_module
         from .models.refined import parse_refinement, refined_label
@@ -441,11 +448,20 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
     """A model from any of its three names: a registered name (built from its default config plus
     ``overrides``, random init), a checkpoint directory or a run directory (its latest checkpoint).
     A spec may end with ``::diffusion=DECODER[&sampler=ddpm|ddim][&steps=N|all][&eta=E]``: the model's
-    forecast refined by a trained diffusion decoder (:mod:`lopr_models.models.refined`).
+    forecast refined by a trained diffusion decoder (:mod:`lopr_models.models.refined`); or with
+    ``::ego=cv|plan``: the model run in the last observed ego frame, its forecast moved to the future
+    ego frames (:class:`lopr_models.models.ego_warp.EgoCompensated`).
     Returns the model in eval mode with ``model.model_label`` set (see :func:`describe_model`)."""
     from .models import create_model
 
     base, sep, options = str(spec).partition("::")
+    if sep and options.startswith("ego="):       # "RUN::ego=cv": forecasting in the last observed ego frame
+        from .models.ego_warp import EgoCompensated, EgoWarpConfig, parse_ego_option
+
+        motion = parse_ego_option(options)
+        model = EgoCompensated(load_model(base, device, weights, **overrides), EgoWarpConfig(motion=motion)).eval()
+        model.model_label = describe_model(spec)[0]
+        return model
     if sep:                     # "RUN::diffusion=DECODER&sampler=ddim&steps=10": refined by the diffusion decoder
         from .extras import diffusion_decoder_module
         from .models.refined import DiffusionRefined, parse_refinement

@@ -113,3 +113,43 @@ def test_the_evaluation_harness_feeds_the_warps_their_poses(synth_store):
     assert [r.horizons[15].n_sequences for r in res] == [2, 2, 2]
     scores = [r.horizons[15].is_mean for r in res]
     assert all(np.isfinite(scores)) and scores[1] != scores[0]        # the warp moves the grid
+
+
+def test_observed_frames_moved_to_the_last_observed_ego_frame_stand_still():
+    """to_last_observed: every observed frame of a drive, seen from the last observed ego frame, is
+    the last frame where the frame saw that world (cells the earlier frame did not see: unknown)."""
+    from lopr_models.ego_frame import to_last_observed
+
+    steps = [3, 1, 4, 2, 2, 2]
+    observed, poses, _ = _window(steps, t_obs=5)
+    aligned = to_last_observed(observed.float(), poses[:, :5], RES)[0].numpy()
+    last = observed[0, -1].numpy()
+    driven = np.cumsum(steps[:4][::-1])[::-1]                    # cells the ego drove from frame t to the last
+    for t in range(4):
+        unseen = _entered(int(driven[t]))                        # ahead of what frame t saw
+        np.testing.assert_array_equal(aligned[t][~unseen], last[~unseen])
+        assert np.all(aligned[t][unseen] == 0.5)
+    np.testing.assert_array_equal(aligned[4], last)
+
+
+@pytest.mark.parametrize("option, warp", [("cv", "ego_warp_cv"), ("plan", "ego_warp_plan")])
+def test_the_fixed_frame_in_the_last_observed_ego_frame_is_the_ego_warp(option, warp):
+    """MODEL::ego=cv|plan runs MODEL in the last observed ego frame; the fixed frame run there and
+    moved to the future ego frames is exactly the ego warp (any poses, turns included)."""
+    from lopr_models.checkpoint import describe_model, load_model
+
+    g = torch.Generator().manual_seed(0)
+    observed = torch.rand(2, 5, H, W, generator=g)
+    yaw = torch.linspace(-0.3, 0.2, 10, dtype=torch.float64)
+    poses = torch.stack([torch.tensor(pose(0.7 * (t - 4), 0.2 * (t - 4) ** 2 / 4, float(yaw[t]) - float(yaw[4])))
+                         for t in range(10)])[None].repeat(2, 1, 1, 1)
+    model = load_model(f"fixed_frame::ego={option}")
+    assert describe_model(f"fixed_frame::ego={option}")[0] == f"fixed_frame+ego:{option}"
+    assert model.conditioning_keys == ("pose",) and not model.is_stochastic
+    out = model.predict(observed, 5, 3, conditioning={"pose": poses})
+    ref = create_model(warp).predict(observed, 5, 3, conditioning={"pose": poses})
+    assert torch.equal(out, ref)
+    with pytest.raises(ValueError, match="ego=cv"):
+        load_model("fixed_frame::ego=sideways")
+    with pytest.raises(ValueError, match="conditioning\\['pose'\\]"):
+        model.predict(observed, 5, 1)

@@ -27,9 +27,10 @@ import torch
 from torch import Tensor
 
 from ..registry import register_model
+from ..ego_frame import future_poses, planar, warp_frames  # noqa: F401  (planar: re-exported)
 from .base import Predictor
 
-__all__ = ["EgoWarpConfig", "EgoWarp", "planar", "warp_last_frame"]
+__all__ = ["EgoWarpConfig", "EgoWarp", "EgoCompensated", "parse_ego_option", "planar", "warp_last_frame"]
 
 
 @dataclass(frozen=True)
@@ -50,38 +51,12 @@ class EgoWarpConfig:
             raise ValueError(f"EgoWarpConfig.unknown must be a probability, got {self.unknown}")
 
 
-def planar(pose: Tensor) -> Tensor:
-    """``(..., 4, 4)`` rigid poses -> ``(..., 3, 3)`` planar ones (x, y and the yaw of the x axis)."""
-    yaw = torch.atan2(pose[..., 1, 0], pose[..., 0, 0])
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    out = torch.zeros(pose.shape[:-2] + (3, 3), dtype=pose.dtype, device=pose.device)
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
-    out[..., 0, 2], out[..., 1, 2], out[..., 2, 2] = pose[..., 0, 3], pose[..., 1, 3], 1.0
-    return out
-
-
 def warp_last_frame(last: Tensor, last_from_future: Tensor, res: float, offset: tuple = (0.0, 0.0),
                     unknown: float = 0.5) -> Tensor:
     """``last`` ``(B, H, W)`` seen from each future ego frame: ``last_from_future`` ``(B, F, 3, 3)``
     planar poses of the future frames in the last frame. Returns ``(B, F, H, W)``, nearest cell."""
-    from ogmkit.grid import GridSpec             # the one grid convention (ogmkit/grid.py)
-
-    b, h, w = last.shape
-    grid = GridSpec(shape=(h, w), resolution_m=res, ego_offset_m=tuple(offset))
-    cell_from_ego = torch.tensor(grid.cell_from_ego, dtype=torch.float64, device=last.device)
-    ego_from_cell = torch.tensor(grid.ego_from_cell, dtype=torch.float64, device=last.device)
-    rows, cols = torch.meshgrid(torch.arange(h, dtype=torch.float64, device=last.device),
-                                torch.arange(w, dtype=torch.float64, device=last.device), indexing="ij")
-    cells = torch.stack([rows.flatten(), cols.flatten(), torch.ones(h * w, dtype=torch.float64, device=last.device)])
-    m = cell_from_ego @ last_from_future.to(torch.float64) @ ego_from_cell          # (B, F, 3, 3)
-    src = m @ cells                                                                   # (B, F, 3, H*W)
-    r = torch.floor(src[:, :, 0] + 0.5).long()
-    c = torch.floor(src[:, :, 1] + 0.5).long()
-    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-    flat = (r.clamp(0, h - 1) * w + c.clamp(0, w - 1)).flatten(1)                     # (B, F*H*W)
-    values = torch.gather(last.flatten(1), 1, flat).view_as(r)
-    out = torch.where(inside, values, torch.full_like(values, unknown))
-    return out.view(b, -1, h, w)
+    frames = last[:, None].expand(-1, last_from_future.shape[1], -1, -1)
+    return warp_frames(frames, last_from_future, res, offset, unknown)
 
 
 @register_model("ego_warp_cv", config=EgoWarpConfig)
@@ -90,22 +65,6 @@ class EgoWarp(Predictor):
     """The last observed frame moved with the ego (module docstring). No parameters."""
 
     conditioning_keys = ("pose",)
-
-    def _future_poses(self, pose: Tensor, t_obs: int, horizon: int) -> Tensor:
-        """``(B, horizon, 3, 3)``: each future frame's planar pose in the last observed frame."""
-        if self.config.motion == "planned":
-            if pose.shape[1] < t_obs + horizon:
-                raise ValueError(f"ego_warp_plan needs the poses of {t_obs} observed + {horizon} future frames, "
-                                 f"conditioning['pose'] has {pose.shape[1]}")
-            return planar(pose[:, t_obs:t_obs + horizon])
-        if t_obs < 2:                         # no motion observed: the fixed frame
-            step = torch.eye(3, dtype=pose.dtype, device=pose.device).expand(pose.shape[0], 3, 3)
-        else:
-            step = torch.linalg.inv(planar(pose[:, t_obs - 2].to(torch.float64)))   # last_from_next
-        steps = [step]
-        for _ in range(horizon - 1):
-            steps.append(steps[-1] @ step)
-        return torch.stack(steps, 1)
 
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:
@@ -117,8 +76,64 @@ class EgoWarp(Predictor):
         if pose.ndim != 4 or pose.shape[0] != observed.shape[0] or pose.shape[-2:] != (4, 4):
             raise ValueError(f"conditioning['pose'] must be (B, T, 4, 4) with B = {observed.shape[0]}, "
                              f"got {tuple(pose.shape)}")
-        future = self._future_poses(pose.to(torch.float64), observed.shape[1], horizon)
+        future = future_poses(pose, observed.shape[1], horizon, self.config.motion)
         cfg = self.config
         out = warp_last_frame(observed[:, -1], future, cfg.resolution_m, tuple(cfg.ego_offset_m), cfg.unknown)
         out = out.to(observed.dtype)
         return out[:, None].expand(-1, num_samples, -1, -1, -1).clone()
+
+
+EGO_OPTIONS = {"cv": "constant_velocity", "plan": "planned"}
+
+
+def parse_ego_option(options: str) -> str:
+    """``"ego=cv"`` or ``"ego=plan"`` (a model spec's options) -> the motion; one-line errors."""
+    key, sep, value = options.partition("=")
+    if key != "ego" or not sep or value not in EGO_OPTIONS or "&" in value:
+        raise ValueError(f"model option {options!r}: expected ego=cv (constant velocity) or ego=plan "
+                         "(the planned trajectory)")
+    return EGO_OPTIONS[value]
+
+
+class EgoCompensated(Predictor):
+    """Any predictor run in the last observed ego frame: the observed frames are moved into it
+    (:func:`~lopr_models.ego_frame.to_last_observed`, with the window's observed poses), ``inner``
+    forecasts there, and each forecast frame is moved to its future ego frame by constant velocity or
+    the planned trajectory (``config.motion``). The inner model then only has to forecast what moves
+    in the world; the ego's own motion is geometry. With ``fixed_frame`` inside it is exactly
+    :class:`EgoWarp`. Spec: ``MODEL::ego=cv`` or ``MODEL::ego=plan`` (``lopr eval``, ``lopr predict``).
+
+    Where cells entered the grid during the observed frames, the aligned frames hold ``unknown``:
+    an inner model trained on aligned windows (``train.ego_frame``) has seen the same."""
+
+    def __init__(self, inner: Predictor, config: EgoWarpConfig):
+        super().__init__(config)
+        self.inner = inner
+
+    @property
+    def is_stochastic(self) -> bool:
+        return bool(getattr(self.inner, "is_stochastic", True))
+
+    @property
+    def conditioning_keys(self):
+        return tuple(dict.fromkeys(tuple(getattr(self.inner, "conditioning_keys", ())) + ("pose",)))
+
+    def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
+                 generator: torch.Generator | None) -> Tensor:
+        from ..ego_frame import to_last_observed
+
+        pose = (conditioning or {}).get("pose")
+        if pose is None:
+            raise ValueError("an ego-compensated model (MODEL::ego=...) needs conditioning['pose'] (the window's "
+                             "ego poses in the last observed frame; OGMSequenceDataset(trajectory=True) gives them)")
+        pose = torch.as_tensor(pose, device=observed.device)
+        t_obs, cfg = observed.shape[1], self.config
+        geometry = (cfg.resolution_m, tuple(cfg.ego_offset_m), cfg.unknown)
+        aligned = to_last_observed(observed, pose[:, :t_obs], *geometry)
+        inner_cond = {k: v for k, v in (conditioning or {}).items() if k in getattr(self.inner, "conditioning_keys", ())}
+        pred = self.inner.predict(aligned, horizon, num_samples, inner_cond, generator)        # (B, K, F, H, W)
+        b, k = pred.shape[:2]
+        future = future_poses(pose, t_obs, horizon, cfg.motion)                               # (B, F, 3, 3)
+        future = future[:, None].expand(b, k, *future.shape[1:]).reshape(b * k, *future.shape[1:])
+        out = warp_frames(pred.reshape(b * k, *pred.shape[2:]), future, *geometry)
+        return out.view(pred.shape).to(observed.dtype)
