@@ -21,9 +21,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "MOTIONS"]
+__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "MOTIONS", "STORE_RESOLUTION_M"]
 
 MOTIONS = ("constant_velocity", "planned")
+#: the cell size of the stores ``ogmkit build`` writes by default (ogmkit.grid.GridSpec)
+STORE_RESOLUTION_M = 1.0 / 3.0
 
 
 def planar(pose: Tensor) -> Tensor:

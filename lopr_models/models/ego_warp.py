@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from ..registry import register_model
-from ..ego_frame import future_poses, planar, warp_frames  # noqa: F401  (planar: re-exported)
+from ..ego_frame import STORE_RESOLUTION_M, future_poses, planar, warp_frames  # noqa: F401  (planar: re-exported)
 from .base import Predictor
 
 __all__ = ["EgoWarpConfig", "EgoWarp", "EgoCompensated", "parse_ego_option", "planar", "warp_last_frame"]
@@ -38,7 +38,7 @@ class EgoWarpConfig:
     """``motion``: ``constant_velocity`` or ``planned``; the grid geometry of the store."""
 
     motion: str = "constant_velocity"
-    resolution_m: float = 1.0 / 3.0
+    resolution_m: float = STORE_RESOLUTION_M
     ego_offset_m: tuple = (0.0, 0.0)     #: the ego origin relative to the grid centre (x, y), metres
     unknown: float = 0.5                 #: the value of cells that enter the grid
 

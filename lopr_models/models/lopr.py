@@ -75,6 +75,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+EGO_FRAMES = ("none", "constant_velocity", "planned")
+
 from ..registry import register_model
 from .base import Predictor
 from .conditioning import ConditioningConfig, ConditioningEncoder
@@ -124,6 +126,12 @@ class LOPRConfig:
     decode_batch: int = 64
     #: the embedded VAE-GAN (encoder + decoder weights are part of the LOPR checkpoint).
     vaegan: VAEGANConfig = field(default_factory=VAEGANConfig)
+    #: the frame LOPR forecasts in. ``none``: each frame's own ego frame (the paper). ``constant_velocity``
+    #: / ``planned``: the last observed ego frame (observed frames moved into it with their poses, so the
+    #: static world stands still), the forecast then moved to the future ego frames by constant velocity
+    #: or the planned trajectory (:mod:`lopr_models.ego_frame`; needs ``conditioning["pose"]``). Training
+    #: moves each whole window into its last observed frame with the true poses (``train.augment="online"``).
+    ego_frame: str = "none"
     #: map / planned trajectory / camera conditioning (:mod:`lopr_models.models.conditioning`);
     #: None: off. A dict is converted; its missing ``d_model``, ``observed``, ``future`` and
     #: ``ogm_embed_dim`` are taken from this config (``token_dim`` for the last).
@@ -154,6 +162,8 @@ class LOPRConfig:
             raise ValueError("dropout must be in [0, 1) and min_std > 0")
         if self.num_locations < 1 or self.num_augmentations < 1:
             raise ValueError("num_locations and num_augmentations must be >= 1")
+        if self.ego_frame not in EGO_FRAMES:
+            raise ValueError(f"ego_frame must be one of {', '.join(EGO_FRAMES)}, got {self.ego_frame!r}")
         c = self.conditioning
         if isinstance(c, Mapping):
             from ..registry import config_from_dict
@@ -218,7 +228,7 @@ class LOPRConfig:
         """The dataset modalities the conditioning needs (``OGMSequenceDataset`` / ``LatentWindowDataset``
         keyword arguments ``maps``, ``trajectory``, ``cameras``)."""
         c = self.conditioning
-        return {"maps": bool(c and c.use_map), "trajectory": bool(c and c.use_trajectory),
+        return {"maps": bool(c and c.use_map), "trajectory": bool(c and c.use_trajectory) or self.ego_frame != "none",
                 "cameras": bool(c and c.use_cameras)}
 
 
@@ -461,6 +471,8 @@ class LOPR(Predictor):
         if cc is not None:           # what the evaluation harness must load and pass
             self.conditioning_keys += (("map",) if cc.use_map else ()) + \
                 (("trajectory", "pose") if cc.use_trajectory else ()) + (("camera",) if cc.use_cameras else ())
+        if cfg.ego_frame != "none" and "pose" not in self.conditioning_keys:
+            self.conditioning_keys += ("pose",)
         d = cfg.d_model
 
         def stack(layers: int) -> CausalTransformer:
@@ -923,11 +935,40 @@ class LOPR(Predictor):
         dev = observed.device
         x = observed.to(self.device, torch.float32)
         cond = {k: (v.to(self.device) if isinstance(v, Tensor) else v) for k, v in conditioning.items()}
+        pose = self._window_pose(cond) if self.config.ego_frame != "none" else None
+        if pose is not None:
+            x = self.to_ego_frame(x, pose[:, :x.shape[1]])
         z_obs = self.encode_observed(x)
         b = x.shape[0]
         k_run = num_samples if self.config.stochastic else 1
         zp = self.predict_latents(z_obs, horizon, k_run, cond, generator)       # (B, k_run, H, C, S, S)
         out = self.decode_latents(zp).clamp(0, 1)
+        if pose is not None:
+            out = self._to_future_frames(out, pose, x.shape[1])
         if k_run != num_samples:
             out = out.expand(b, num_samples, *out.shape[2:]).clone()
         return out.to(dev)
+
+    # ------------------------------------------------------------------------------ ego frame
+    def _window_pose(self, cond: dict) -> Tensor:
+        pose = cond.get("pose")
+        if pose is None:
+            raise ValueError(f"this LOPR forecasts in the last observed ego frame (ego_frame={self.config.ego_frame!r}) "
+                             "and needs conditioning['pose'] (OGMSequenceDataset(trajectory=True) gives it)")
+        return torch.as_tensor(pose, device=self.device)
+
+    def to_ego_frame(self, frames: Tensor, pose: Tensor) -> Tensor:
+        """``frames`` ``(B, T, H, W)`` seen from the last observed ego frame, given their poses in it
+        ``(B, T, 4, 4)`` (the training windows, observed and future frames, are moved the same way)."""
+        from ..ego_frame import STORE_RESOLUTION_M, to_last_observed
+
+        return to_last_observed(frames, pose, STORE_RESOLUTION_M)
+
+    def _to_future_frames(self, out: Tensor, pose: Tensor, t_obs: int) -> Tensor:
+        """Forecasts ``(B, K, F, H, W)`` in the last observed frame -> each in its future ego frame."""
+        from ..ego_frame import STORE_RESOLUTION_M, future_poses, warp_frames
+
+        b, k, f = out.shape[:3]
+        fut = future_poses(pose, t_obs, f, self.config.ego_frame)
+        fut = fut[:, None].expand(b, k, *fut.shape[1:]).reshape(b * k, *fut.shape[1:])
+        return warp_frames(out.reshape(b * k, *out.shape[2:]), fut, STORE_RESOLUTION_M).view(out.shape).to(out.dtype)

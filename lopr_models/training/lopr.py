@@ -196,8 +196,17 @@ class LOPRTask(TrainTask):
                 eps = torch.randn(z.shape, generator=self.noise, device=dev)
                 z = z + torch.exp(0.5 * lv) * eps
         else:
-            z = m.encode_observed(batch["ogm"].to(dev, torch.float32))
+            z = m.encode_observed(self._window_frames(batch))
         return m.normalize(z)
+
+    def _window_frames(self, batch: Mapping) -> torch.Tensor:
+        """The batch's OGMs ``(B, T, H, W)`` on the device, moved into each window's last observed ego
+        frame (with the true poses of all its frames) when the model forecasts there (``ego_frame``)."""
+        m = self.model
+        ogm = batch["ogm"].to(m.device, torch.float32)
+        if m.config.ego_frame != "none":
+            ogm = m.to_ego_frame(ogm, batch["pose"].to(m.device))
+        return ogm
 
     def _loss(self, batch: Mapping, step: int) -> dict:
         model, dev, lc = self.model, self.model.device, self.loss_config
@@ -212,7 +221,7 @@ class LOPRTask(TrainTask):
                 raise ValueError("loss.decoded_weight needs the windows' OGMs in the batch")
             frames = pick_decoded_frames(z.shape[0], out["pred"].shape[1], model.config.observed,
                                          lc.decoded_frames, self.noise, dev)
-            dec = decoded_bce(model.denormalize(out["pred"]), batch["ogm"].to(dev), frames, model.vaegan.decode_logits)
+            dec = decoded_bce(model.denormalize(out["pred"]), self._window_frames(batch), frames, model.vaegan.decode_logits)
             terms["decoded"] = dec
             terms["total"] = terms["total"] + lc.decoded_weight * dec
         logs = {k: terms[k] for k in ("total", "recon", "kl", "kl_raw", "kl_weighted", "decoded") if k in terms}
@@ -235,8 +244,8 @@ class LOPRTask(TrainTask):
             ogm = item["ogm"]
             t_o, t_f = ds.observed, ds.future
             g = torch.Generator(device=model.device).manual_seed(self.config.seed)
-            pred = model.predict(ogm[None, :t_o].to(model.device), t_f, samples,
-                                 conditioning={"location": item["location"][None].to(model.device)},
+            cond = {k: item[k][None].to(model.device) for k in ("location", "pose") if k in item}
+            pred = model.predict(ogm[None, :t_o].to(model.device), t_f, samples, conditioning=cond,
                                  generator=g)[0].float().cpu().numpy()
         finally:
             model.train(was)
@@ -262,7 +271,11 @@ def _init_from(model, m_cfg, source: str) -> None:
 def _online_stats(model, ds, max_windows: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
     """Latent statistics from encoding (identity-augmented) windows when there is no latent store."""
     idx = np.unique(np.linspace(0, len(ds) - 1, min(max_windows, len(ds))).round().astype(int))
-    zs = [model.encode_observed(ds.get(int(i), augmentation=0, ogm=True)["ogm"][None]) for i in idx]
+    def frames(item):
+        ogm = item["ogm"][None].to(model.device, torch.float32)
+        return model.to_ego_frame(ogm, item["pose"][None].to(model.device)) if model.config.ego_frame != "none" else ogm
+
+    zs = [model.encode_observed(frames(ds.get(int(i), augmentation=0, ogm=True))) for i in idx]
     z = torch.cat(zs, 1)[0].double()                    # (frames, C, S, S)
     return z.mean(dim=(0, 2, 3)).float(), z.std(dim=(0, 2, 3)).clamp_min(1e-6).float()
 
@@ -356,6 +369,9 @@ def _dataset(m_cfg, l_cfg, t_cfg, store: str, lat_path: str | None, split, scene
     """The training windows, checked against the model's latent and grid shapes."""
     from ..data.latents import LatentWindowDataset
 
+    if m_cfg.ego_frame != "none" and t_cfg.augment != "online":
+        raise ValueError(f"model.ego_frame={m_cfg.ego_frame!r} trains on windows moved into their last observed ego "
+                         "frame, which stored latents (of ego-centric frames) cannot give: set train.augment='online'")
     ds = LatentWindowDataset(lat_path, store, split=split, scenes=scenes, observed=m_cfg.observed,
                              future=m_cfg.future, rate_hz=t_cfg.rate_hz, window_step=t_cfg.window_step,
                              augment=t_cfg.augment, seed=t_cfg.seed, logvar=t_cfg.sample_latents,
