@@ -201,3 +201,22 @@ def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     assert all(s.get("output") is not None for s in summary["stages"].values())
     assert (tmp_path / name / "results.md").read_text().startswith("# ")
     assert list(csv.DictReader(open(tmp_path / name / "results.csv")))
+
+
+@pytest.mark.slow       # three tiny LOPR trainings with online encoding and one evaluation of seven models
+def test_ego_frame_recipe_tiny_trains_the_variants_and_pairs_them(lopr_recipe_run, synth_store, tmp_path):
+    """The issue-22 probe at its tiny size on Table 2's stages (given): LOPR trained online in its own
+    ego frame and in the last observed ego frame (both motions), evaluated beside the ego warps."""
+    taken = {f"table2.{n}": json.loads((lopr_recipe_run / n / "stage.json").read_text())["output"]
+             for n in ("vaegan", "latents", "lopr")}
+    out = tmp_path / "ego"
+    run_recipe(REPO / "recipes" / "lopr_ego_frame.json", out, size="tiny",
+               stores={"table2.store": synth_store, **taken}, jobs=0, say=lambda m: None)
+    from lopr_models import checkpoint as CK
+
+    for name, frame in (("lopr_online", "none"), ("lopr_ego_cv", "constant_velocity"), ("lopr_ego_plan", "planned")):
+        ck = CK.resolve_checkpoint(out / name / "run")
+        assert CK.load_checkpoint(ck).config.ego_frame == frame
+    rows = {r["model"]: r for r in csv.DictReader(open(out / "lopr_ego_frame.csv"))}
+    assert {"fixed_frame", "ego_warp_cv", "ego_warp_plan", "lopr", "lopr_online", "lopr_ego_cv", "lopr_ego_plan"} <= set(rows)
+    assert float(rows["lopr_ego_cv"]["is_4"]) > 0 and rows["lopr_ego_cv"]["train_steps"] == "2"

@@ -96,6 +96,7 @@ class ModelResult:
     horizons: dict = field(default_factory=dict)  #: horizon -> HorizonMetrics
     hz: float = math.nan
     seconds_per_prediction: float = math.nan
+    speed_horizon: int = 15          #: frames of the timed prediction
     memory_mb: float = math.nan
     memory_kind: str = ""
     device: str = "cpu"
@@ -294,14 +295,17 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
             say(f"  {label}: IS_recon {r.is_recon:.3f} ± {r.is_recon_sem:.3f} over {rec['n_frames']} frames")
     for (_, _, model), r in zip(loaded, results):
         r.params_m = sum(p.numel() for p in model.parameters()) / 1e6
+    # The timed window's conditioning covers the longest evaluated horizon: a model that reads the
+    # planned poses cannot forecast further, so evaluations of shorter horizons time that many frames.
+    timed_h = min(speed_horizon, speed_h) if speed_h else speed_horizon
     # All timings first, then all memory figures (the memory probe changes glibc's mmap threshold).
     for (label, _, model), r in zip(loaded, results):
         cond = {k: v for k, v in speed_cond.items() if k in model.conditioning_keys}
-        s = measure_speed(model, speed_input, horizon=speed_horizon, runs=speed_runs, conditioning=cond)
-        r.hz, r.seconds_per_prediction = s["hz"], s["seconds"]
+        s = measure_speed(model, speed_input, horizon=timed_h, runs=speed_runs, conditioning=cond)
+        r.hz, r.seconds_per_prediction, r.speed_horizon = s["hz"], s["seconds"], timed_h
     for (label, _, model), r in zip(loaded, results):
         cond = {k: v for k, v in speed_cond.items() if k in model.conditioning_keys}
-        s = measure_memory(model, speed_input, horizon=speed_horizon, conditioning=cond)
+        s = measure_memory(model, speed_input, horizon=timed_h, conditioning=cond)
         r.memory_mb, r.memory_kind = s["memory_mb"], s["memory_kind"]
         say(f"  {label}: {r.hz:.1f} Hz, {r.memory_mb:.1f} MB")
     return results

@@ -80,7 +80,7 @@ def write_results(results: Sequence[ModelResult], out: str | os.PathLike, horizo
         f"cells (p ≥ 0.85, counts pooled over the horizon) are of the chosen sample. Temporal consistency "
         f"(results.csv `tc_*`): mean IS between consecutive frames of the chosen sample, beside the same for "
         f"the true frames (`tc_true_*`).",
-        f"Hz: 1 / median time of one {meta.get('speed_horizon', 15)}-frame prediction (1 sample, batch 1) "
+        f"Hz: 1 / median time of one {getattr(r0, 'speed_horizon', meta.get('speed_horizon', 15))}-frame prediction (1 sample, batch 1) "
         f"after warm-up on {meta.get('device', 'cpu')}"
         + (f" ({meta['threads']} torch threads)" if meta.get("threads") else "") + f". Memory: {r0.memory_kind}.",
     ]
