@@ -85,14 +85,15 @@ CONDITIONING = {
 }
 
 
-def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none", size: str = "paper"):
+def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none", size: str = "paper",
+          ego_frame: str = "none"):
     from lopr_models import create_model
     from lopr_models.models.lopr import TINY_FIELDS, LOPRConfig
 
     torch.manual_seed(0)
     name = "lopr" if stochastic else "lopr_deterministic"
     fields = {k: v for k, v in TINY_FIELDS.items() if k != "vaegan"} if size == "tiny" else {}
-    model = create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg,
+    model = create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg, ego_frame=ego_frame,
                                                    conditioning=CONDITIONING[conditioning], **fields))
     with torch.no_grad():                      # a moving roll-out (the head is zero-initialised)
         model.out_head.weight.normal_(0, 0.02)
@@ -135,23 +136,23 @@ def memory_mb(model, obs, k: int, cond, device) -> float:
                           input_bytes=obs.numel() * obs.element_size())
 
 
-def conditioning_inputs(name: str, device) -> dict:
+def conditioning_inputs(name: str, device, ego_frame: str = "none") -> dict:
     """The ``conditioning`` dict of one forecast: the location, plus for conditioned models the map
     raster of the observed and future frames (1, 20, 3, 128, 128), the poses (1, 20, 4, 4) of a
     straight drive at 10 m/s (the planned trajectory follows from them) and six 224 x 224 camera
-    views of the 5 observed frames (1, 5, 6, 3, 224, 224)."""
+    views of the 5 observed frames (1, 5, 6, 3, 224, 224). A LOPR forecasting in the last observed ego
+    frame (``ego_frame``) gets the poses too."""
     gen = torch.Generator().manual_seed(1)
     cond = {"location": torch.eye(12)[[0]]}
-    flags = CONDITIONING[name]
-    if flags:
-        if flags["use_map"]:
-            cond["map"] = (torch.rand(1, 20, 3, 128, 128, generator=gen) > 0.7).float()
-        if flags["use_trajectory"]:
-            pose = torch.eye(4).repeat(1, 20, 1, 1)
-            pose[0, :, 0, 3] = torch.arange(20) * 1.0
-            cond["pose"] = pose
-        if flags["use_cameras"]:
-            cond["camera"] = torch.randint(0, 256, (1, 5, 6, 3, 224, 224), generator=gen, dtype=torch.uint8)
+    flags = CONDITIONING[name] or {"use_map": False, "use_trajectory": False, "use_cameras": False}
+    if flags["use_map"]:
+        cond["map"] = (torch.rand(1, 20, 3, 128, 128, generator=gen) > 0.7).float()
+    if flags["use_trajectory"] or ego_frame != "none":
+        pose = torch.eye(4).repeat(1, 20, 1, 1)
+        pose[0, :, 0, 3] = torch.arange(20) * 1.0 - 4.0          # in the last observed (5th) frame
+        cond["pose"] = pose
+    if flags["use_cameras"]:
+        cond["camera"] = torch.randint(0, 256, (1, 5, 6, 3, 224, 224), generator=gen, dtype=torch.uint8)
     return {k: v.to(device) for k, v in cond.items()}
 
 
@@ -181,11 +182,11 @@ def count_gflop(fn) -> float:
 
 
 def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
-    stoch = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr)
-    det = build(False, vae_cfg, vae_model, device, args.conditioning, args.lopr)
+    stoch = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame)
+    det = build(False, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame)
     g = torch.Generator(device=device)
     obs = torch.rand(1, 5, 128, 128, generator=torch.Generator().manual_seed(0)).to(device)
-    cond = conditioning_inputs(args.conditioning, device)
+    cond = conditioning_inputs(args.conditioning, device, args.ego_frame)
     with torch.inference_mode():
         z_obs = stoch.normalize(stoch.encode_observed(obs))
     k_many = args.samples
@@ -267,6 +268,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--max-seconds", type=float, default=30.0, help="stop a case's runs after this much time")
     ap.add_argument("--conditioning", default="none", choices=sorted(CONDITIONING),
                     help="none | map_traj | all (maps, planned trajectory and six cameras; paper-size encoders)")
+    ap.add_argument("--ego-frame", default="none", choices=("none", "constant_velocity", "planned"),
+                    help="LOPRConfig.ego_frame: forecast in the last observed ego frame (issue 22)")
     args = ap.parse_args(argv)
     say = reporter(args.json)
     torch.set_num_threads(args.threads)
@@ -294,7 +297,7 @@ def main(argv=None) -> dict:
     if "cuda" in results:
         goals["cuda_stochastic_ge_100hz"] = results["cuda"]["stochastic_hz"] >= 100
     out = {"device": primary["device"], **{k: primary[k] for k in keys},
-           "vaegan": args.vaegan, "conditioning": args.conditioning, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
+           "vaegan": args.vaegan, "conditioning": args.conditioning, "ego_frame": args.ego_frame, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
            "parameters": primary["parameters"], "goals": goals, "results": results,
            "timed": "model.predict(observed (1, 5, 128, 128), horizon=15, num_samples=K) inside inference_mode: "
                     "VAE-GAN encode of 5 frames + latent roll-out + VAE-GAN decode of 15 * K frames; "
