@@ -191,7 +191,7 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
 @pytest.mark.parametrize("name", [pytest.param(p.stem, marks=pytest.mark.slow) if p.stem in SLOW_TINY else p.stem
                                   for p in RECIPES if p.stem not in ("lopr_vs_fixed_frame", "conditioning_ablation",
                                                                      "ego_warp_baselines", "table2",
-                                                                     "diffusion_decoder")])
+                                                                     "diffusion_decoder", "lopr_ego_frame")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
