@@ -414,6 +414,12 @@ def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
     """``(label, source)`` of a model spec without building it: a registered name gives ``(name,
     "registry")``; a checkpoint or run directory ``("model:step_N", checkpoint path)``. Raises
     :class:`UnknownModelError` naming the three accepted forms otherwise."""
+    from .models.ego_fill import split_fill_spec
+
+    filled = split_fill_spec(str(spec))
+    if filled:                                   # "SEEN::fill=FILL": the cells entering the grid from FILL
+        (seen, s_src), (fill, f_src) = describe_model(filled[0]), describe_model(filled[1])
+        return f"{seen}+fill:{fill}", f"{s_src}::fill={f_src}"
     base, sep, options = str(spec).partition("::")
     if sep and options.startswith("ego="):       # run in the last observed ego frame (load_model)
         from .models.ego_warp import parse_ego_option
@@ -422,6 +428,13 @@ def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
         label, source = describe_model(base)
         tag = "cv" if motion == "constant_velocity" else "plan"
         return f"{label}+ego:{tag}", f"{base if source == 'registry' else source}::{options}"
+    if sep and options.startswith("decode="):    # a LOPR decoding by another rule (load_model)
+        from .models.lopr import parse_decode_option
+
+        fields = parse_decode_option(options)
+        label, source = describe_model(base)
+        tag = fields["decode"] + (f"@{fields['change_threshold']:g}" if fields.get("change_threshold") else "")
+        return f"{label}+decode:{tag}", f"{base if source == 'registry' else source}::{options}"
     if sep:                     # a forecast refined by a diffusion decoder (load_model)
         from .extras import diffusion_decoder_module
         from .models.refined import parse_refinement, refined_label
@@ -450,16 +463,37 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
     A spec may end with ``::diffusion=DECODER[&sampler=ddpm|ddim][&steps=N|all][&eta=E]``: the model's
     forecast refined by a trained diffusion decoder (:mod:`lopr_models.models.refined`); or with
     ``::ego=cv|plan``: the model run in the last observed ego frame, its forecast moved to the future
-    ego frames (:class:`lopr_models.models.ego_warp.EgoCompensated`).
+    ego frames (:class:`lopr_models.models.ego_warp.EgoCompensated`); or, for a LOPR, with
+    ``::decode=residual[&threshold=T]|full`` (``LOPRConfig.decode``). ``SEEN::fill=FILL`` (the last
+    option) fills the cells an ego-frame forecast has not seen from a second model
+    (:class:`lopr_models.models.ego_fill.EgoFilled`).
     Returns the model in eval mode with ``model.model_label`` set (see :func:`describe_model`)."""
     from .models import create_model
+    from .models.ego_fill import EgoFillConfig, EgoFilled, ego_motion_of, split_fill_spec
 
+    filled = split_fill_spec(str(spec))
+    if filled:                                   # "SEEN::fill=FILL" (lopr_models.models.ego_fill)
+        seen = load_model(filled[0], device, weights, **overrides)
+        fill = load_model(filled[1], device, weights)
+        model = EgoFilled(seen, fill, EgoFillConfig(motion=ego_motion_of(seen))).eval()
+        model.model_label = describe_model(spec)[0]
+        return model
     base, sep, options = str(spec).partition("::")
     if sep and options.startswith("ego="):       # "RUN::ego=cv": forecasting in the last observed ego frame
         from .models.ego_warp import EgoCompensated, EgoWarpConfig, parse_ego_option
 
         motion = parse_ego_option(options)
         model = EgoCompensated(load_model(base, device, weights, **overrides), EgoWarpConfig(motion=motion)).eval()
+        model.model_label = describe_model(spec)[0]
+        return model
+    if sep and options.startswith("decode="):    # "RUN::decode=residual": a LOPR's forecast decoded as a change
+        from .models.lopr import LOPR, parse_decode_option
+
+        fields = parse_decode_option(options)
+        model = load_model(base, device, weights, **overrides)
+        if not isinstance(model, LOPR):
+            raise ValueError(f"model option {options!r} applies to a LOPR, {base} is a {type(model).__name__}")
+        model = model.with_decode(**fields).eval()
         model.model_label = describe_model(spec)[0]
         return model
     if sep:                     # "RUN::diffusion=DECODER&sampler=ddim&steps=10": refined by the diffusion decoder

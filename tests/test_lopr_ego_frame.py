@@ -54,3 +54,65 @@ def test_an_ego_frame_lopr_trains_on_aligned_windows_and_refuses_stored_latents(
     assert s["step"] == 2 and math.isfinite(s["last"]["total"])
     model = CK.load_checkpoint(s["checkpoint"])
     assert model.config.ego_frame == "constant_velocity" and "pose" in model.conditioning_keys
+
+
+@pytest.mark.parametrize("motion,warp", [("constant_velocity", "ego_warp_cv"), ("planned", "ego_warp_plan")])
+def test_residual_decoding_keeps_the_observed_frame_where_the_forecast_does_not_change(motion, warp):
+    from lopr_models.models import create_model
+
+    model = make_model("lopr_deterministic", ego_frame=motion, decode="residual")
+    with torch.no_grad():                  # a residual head at zero forecasts z_t = z_last: no change
+        model.out_head.weight.zero_()
+        model.out_head.bias.zero_()
+    obs = observed_frames(2, 5)
+    cond = {"location": torch.eye(12)[[0, 3]], "pose": drive_poses(2, 5 + 6)}
+    out = model.predict(obs, 6, 2, conditioning=cond)
+    ref = create_model(warp).predict(obs, 6, 2, conditioning=cond)      # the ego warp of the last frame
+    torch.testing.assert_close(out, ref, atol=1e-6, rtol=0)
+    moving = make_model("lopr_deterministic", ego_frame=motion, decode="residual", change_threshold=0.999)
+    torch.testing.assert_close(moving.predict(obs, 6, 2, conditioning=cond), ref, atol=1e-6, rtol=0)  # all dropped
+    full = model.with_decode("full").predict(obs, 6, 2, conditioning=cond)
+    assert (full - ref).abs().max() > 0.05            # decoded whole, the frame is the VAE-GAN's
+    with pytest.raises(ValueError, match="set ego_frame too"):
+        make_model("lopr", decode="residual")
+    with pytest.raises(ValueError, match="decode must be one of"):
+        make_model("lopr", ego_frame=motion, decode="sharp")
+
+
+def test_the_decode_spec_option_loads_a_lopr_decoding_the_change(tmp_path):
+    from lopr_models import checkpoint as CK
+
+    model = make_model("lopr", ego_frame="planned")
+    CK.save_checkpoint(model, tmp_path / "ck")
+    spec = f"{tmp_path / 'ck'}::decode=residual"
+    loaded = CK.load_model(spec)
+    assert loaded.config.decode == "residual" and loaded.model_label.endswith("+decode:residual")
+    assert CK.describe_model(spec)[0] == loaded.model_label
+    with pytest.raises(ValueError, match="expected decode=residual\\[&threshold=T\\] or decode=full"):
+        CK.load_model(f"{tmp_path / 'ck'}::decode=sharp")
+    gated = CK.load_model(f"{tmp_path / 'ck'}::decode=residual&threshold=0.25")
+    assert gated.config.change_threshold == 0.25 and gated.model_label.endswith("+decode:residual@0.25")
+    with pytest.raises(ValueError, match="applies to a LOPR"):
+        CK.load_model("fixed_frame::decode=residual")
+
+
+def test_fill_takes_the_cells_entering_the_grid_from_the_second_model_and_the_rest_from_the_first():
+    from lopr_models import checkpoint as CK
+
+    obs = observed_frames(2, 5)
+    cond = {"location": torch.eye(12)[[0, 3]], "pose": drive_poses(2, 5 + 6)}
+    warp = CK.load_model("ego_warp_cv").predict(obs, 6, 2, conditioning=cond)
+    filled = CK.load_model("ego_warp_cv::fill=fixed_frame")
+    assert filled.model_label == "ego_warp_cv+fill:fixed_frame" and {"pose", "location"} >= set(filled.conditioning_keys)
+    out = filled.predict(obs, 6, 2, conditioning=cond)
+    seen = filled.seen_mask(cond["pose"], 5, 6, (128, 128))[:, None].expand_as(out)
+    assert 0.05 < (~seen).float().mean() < 0.6                 # the drive brings new cells in, more each step
+    assert (~seen[:, :, -1]).sum() > (~seen[:, :, 0]).sum()
+    torch.testing.assert_close(out[seen], warp[seen], atol=0, rtol=0)
+    last = obs[:, None, None, -1].expand_as(out)               # the fixed frame: the last frame, unmoved
+    torch.testing.assert_close(out[~seen], last[~seen], atol=0, rtol=0)
+    assert bool((warp[~seen] == 0.5).all())                    # what the warp alone leaves unknown
+    with pytest.raises(ValueError, match="forecasts in its own frames"):
+        CK.load_model("fixed_frame::fill=fixed_frame")
+    with pytest.raises(ValueError, match="needs conditioning\\['pose'\\]"):
+        filled.predict(obs, 6, 1, conditioning={})

@@ -191,7 +191,8 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
 @pytest.mark.parametrize("name", [pytest.param(p.stem, marks=pytest.mark.slow) if p.stem in SLOW_TINY else p.stem
                                   for p in RECIPES if p.stem not in ("lopr_vs_fixed_frame", "conditioning_ablation",
                                                                      "ego_warp_baselines", "table2",
-                                                                     "diffusion_decoder", "lopr_ego_frame")])
+                                                                     "diffusion_decoder", "lopr_ego_frame",
+                                                                     "lopr_residual")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -220,3 +221,31 @@ def test_ego_frame_recipe_tiny_trains_the_variants_and_pairs_them(lopr_recipe_ru
     rows = {r["model"]: r for r in csv.DictReader(open(out / "lopr_ego_frame.csv"))}
     assert {"fixed_frame", "ego_warp_cv", "ego_warp_plan", "lopr", "lopr_online", "lopr_ego_cv", "lopr_ego_plan"} <= set(rows)
     assert float(rows["lopr_ego_cv"]["is_4"]) > 0 and rows["lopr_ego_cv"]["train_steps"] == "2"
+
+
+@pytest.mark.slow       # two tiny LOPR trainings, a store and two evaluations of ten and eight models
+def test_residual_recipe_tiny_decodes_the_change_and_fills_from_the_own_frame_lopr(lopr_recipe_run, synth_store,
+                                                                                   tmp_path):
+    """The issue-22 second probe at its tiny size on Table 2's stages (given) and lopr_ego_frame's (run)."""
+    taken = {f"table2.{n}": json.loads((lopr_recipe_run / n / "stage.json").read_text())["output"]
+             for n in ("vaegan", "latents", "lopr")}
+    out = tmp_path / "residual"
+    run_recipe(REPO / "recipes" / "lopr_residual.json", out, size="tiny",
+               stores={"table2.store": synth_store, "lopr_ego_frame.table2.store": synth_store, **taken,
+                       **{f"lopr_ego_frame.table2.{n}": p for n, p in
+                          ((k.split(".")[1], v) for k, v in taken.items())}},
+               jobs=0, say=lambda m: None)
+    rows = {r["model"]: r for r in csv.DictReader(open(out / "lopr_residual.csv"))}
+    assert {"ego_warp_cv_fill", "lopr_ego_cv_res_fill", "lopr_ego_plan_res_fill", "lopr_det_ego_cv_res_fill"} <= set(rows)
+    assert float(rows["lopr_ego_cv_res_fill"]["is_4"]) > 0
+    assert "eval_heldout" in (out / "results.md").read_text()
+
+
+def test_a_stage_reached_through_two_recipes_is_one_stage():
+    from lopr_models.recipes.spec import expand
+
+    stages = expand(load_recipe(REPO / "recipes" / "lopr_residual.json"), {})
+    assert not any(n.startswith("lopr_ego_frame.table2.") for n in stages)      # not built a second time
+    assert stages["lopr_ego_frame.store"] == {"kind": "_alias", "of": "table2.store"}
+    assert stages["lopr_ego_frame.lopr_ego_cv"]["vaegan"] == "@lopr_ego_frame.vaegan"
+    assert stages["lopr_ego_frame.vaegan"]["of"] == "table2.vaegan" and stages["vaegan"]["of"] == "table2.vaegan"

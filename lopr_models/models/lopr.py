@@ -76,6 +76,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 EGO_FRAMES = ("none", "constant_velocity", "planned")
+DECODES = ("full", "residual")
 
 from ..registry import register_model
 from .base import Predictor
@@ -132,6 +133,16 @@ class LOPRConfig:
     #: or the planned trajectory (:mod:`lopr_models.ego_frame`; needs ``conditioning["pose"]``). Training
     #: moves each whole window into its last observed frame with the true poses (``train.augment="online"``).
     ego_frame: str = "none"
+    #: how forecast latents become frames. ``full``: each decoded on its own (the paper). ``residual``
+    #: (needs an ``ego_frame``): the last observed frame plus the decoded change since it,
+    #: ``clamp(x_last + D(z_t) - D(z_last), 0, 1)``. In the last observed ego frame the static world
+    #: stands still, so what the forecast leaves unchanged keeps the observed frame's sharpness and the
+    #: VAE-GAN's reconstruction error cancels; only what the model moves comes from the decoder. A
+    #: prediction-time choice: the training objective is the same (``lopr eval`` spec ``RUN::decode=residual``).
+    decode: str = "full"
+    #: with ``decode="residual"``: decoded changes smaller than this (in probability) are dropped, since
+    #: the VAE-GAN's reconstruction noise makes small changes everywhere; 0 keeps every change.
+    change_threshold: float = 0.0
     #: map / planned trajectory / camera conditioning (:mod:`lopr_models.models.conditioning`);
     #: None: off. A dict is converted; its missing ``d_model``, ``observed``, ``future`` and
     #: ``ogm_embed_dim`` are taken from this config (``token_dim`` for the last).
@@ -164,6 +175,13 @@ class LOPRConfig:
             raise ValueError("num_locations and num_augmentations must be >= 1")
         if self.ego_frame not in EGO_FRAMES:
             raise ValueError(f"ego_frame must be one of {', '.join(EGO_FRAMES)}, got {self.ego_frame!r}")
+        if self.decode not in DECODES:
+            raise ValueError(f"decode must be one of {', '.join(DECODES)}, got {self.decode!r}")
+        if not 0 <= self.change_threshold < 1:
+            raise ValueError(f"change_threshold must be in [0, 1), got {self.change_threshold!r}")
+        if self.decode == "residual" and self.ego_frame == "none":
+            raise ValueError("decode='residual' adds the decoded change to the last observed frame, which only "
+                             "stands still in the last observed ego frame: set ego_frame too")
         c = self.conditioning
         if isinstance(c, Mapping):
             from ..registry import config_from_dict
@@ -437,6 +455,27 @@ CONDITIONED_VARIANTS: dict[str, dict[str, bool]] = {
     for flags in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1))
 }
 CONDITIONED_VARIANTS = {k: {m: bool(v) for m, v in d.items()} for k, d in CONDITIONED_VARIANTS.items()}
+
+
+def parse_decode_option(options: str) -> dict:
+    """``"decode=residual[&threshold=T]"`` or ``"decode=full"`` (a model spec's options) -> the
+    ``LOPRConfig`` fields they set; one-line errors."""
+    fields: dict = {}
+    for part in options.split("&"):
+        key, sep, value = part.partition("=")
+        if key == "decode" and sep and value in DECODES and "decode" not in fields:
+            fields["decode"] = value
+        elif key == "threshold" and sep and "change_threshold" not in fields:
+            try:
+                fields["change_threshold"] = float(value)
+            except ValueError:
+                break
+        else:
+            break
+    else:
+        if "decode" in fields:
+            return fields
+    raise ValueError(f"model option {options!r}: expected decode=residual[&threshold=T] or decode=full")
 
 
 def _register_variants(cls):
@@ -943,11 +982,23 @@ class LOPR(Predictor):
         k_run = num_samples if self.config.stochastic else 1
         zp = self.predict_latents(z_obs, horizon, k_run, cond, generator)       # (B, k_run, H, C, S, S)
         out = self.decode_latents(zp).clamp(0, 1)
+        if self.config.decode == "residual":     # the last observed frame plus the decoded change since it
+            change = out - self.decode_latents(z_obs[:, -1])[:, None, None]             # (B, K, F, H, W)
+            if self.config.change_threshold > 0:
+                change = torch.where(change.abs() >= self.config.change_threshold, change, torch.zeros_like(change))
+            out = (x[:, -1, None, None] + change).clamp(0, 1)
         if pose is not None:
             out = self._to_future_frames(out, pose, x.shape[1])
         if k_run != num_samples:
             out = out.expand(b, num_samples, *out.shape[2:]).clone()
         return out.to(dev)
+
+    def with_decode(self, decode: str, change_threshold: float = 0.0) -> "LOPR":
+        """This model (same weights) decoding its forecasts by ``decode`` (see ``LOPRConfig.decode``)."""
+        from dataclasses import replace
+
+        self.config = replace(self.config, decode=decode, change_threshold=change_threshold)
+        return self
 
     # ------------------------------------------------------------------------------ ego frame
     def _window_pose(self, cond: dict) -> Tensor:

@@ -90,7 +90,10 @@ def resolve(obj: Any, outputs: Mapping[str, Any]) -> Any:
 
 def expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
     """Stages with ``recipe_stage`` entries replaced by the other recipe's stages (prefixed), or by
-    the output of a finished run of it (``reuse``)."""
+    the output of a finished run of it (``reuse``).
+
+    A stage is named after the recipe that defines it, not the path that reached it: ``table2.store``
+    reached directly and through ``lopr_ego_frame`` is one stage, built once."""
     stages: dict[str, dict] = {}
     folder = Path(recipe["_path"]).parent
     for name, st in recipe["stages"].items():
@@ -108,15 +111,21 @@ def expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
         needed = closure(sub, st["stage"])
         prefix = f"{st['recipe']}."
         for n in needed:
-            s = _rename_refs(sub[n], prefix)
-            stages[prefix + n] = s
+            # a stage of a deeper recipe already has its defining recipe's name (``table2.store``)
+            stages.setdefault(_canonical(n, prefix), _rename_refs(sub[n], prefix))
         stages[name] = {"kind": "_alias", "of": prefix + st["stage"]}
     return stages
 
 
+def _canonical(name: str, prefix: str) -> str:
+    """A sub-recipe's stage name at this level: its own stages take its prefix; stages it took from a
+    deeper recipe keep that recipe's (recipe stage names hold no dots)."""
+    return name if "." in name else prefix + name
+
+
 def _rename_refs(obj: Any, prefix: str) -> Any:
     if isinstance(obj, str):               # (a sub-path stays behind the renamed stage)
-        return _REF.sub(lambda m: f"@{prefix}{m.group(1)}{m.group(2)}", obj)
+        return _REF.sub(lambda m: f"@{_canonical(m.group(1), prefix)}{m.group(2)}", obj)
     if isinstance(obj, dict):
         return {k: _rename_refs(v, prefix) for k, v in obj.items()}
     if isinstance(obj, list):
