@@ -86,7 +86,7 @@ CONDITIONING = {
 
 
 def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none", size: str = "paper",
-          ego_frame: str = "none"):
+          ego_frame: str = "none", decode: str = "full"):
     from lopr_models import create_model
     from lopr_models.models.lopr import TINY_FIELDS, LOPRConfig
 
@@ -94,7 +94,7 @@ def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "non
     name = "lopr" if stochastic else "lopr_deterministic"
     fields = {k: v for k, v in TINY_FIELDS.items() if k != "vaegan"} if size == "tiny" else {}
     model = create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg, ego_frame=ego_frame,
-                                                   conditioning=CONDITIONING[conditioning], **fields))
+                                                   decode=decode, conditioning=CONDITIONING[conditioning], **fields))
     with torch.no_grad():                      # a moving roll-out (the head is zero-initialised)
         model.out_head.weight.normal_(0, 0.02)
     if vae_model is not None:
@@ -182,8 +182,8 @@ def count_gflop(fn) -> float:
 
 
 def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
-    stoch = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame)
-    det = build(False, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame)
+    stoch = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame, args.decode)
+    det = build(False, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame, args.decode)
     g = torch.Generator(device=device)
     obs = torch.rand(1, 5, 128, 128, generator=torch.Generator().manual_seed(0)).to(device)
     cond = conditioning_inputs(args.conditioning, device, args.ego_frame)
@@ -230,6 +230,14 @@ def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
         (f"stochastic_{k_many}_samples_latent", latent(stoch, k_many)),
         (f"stochastic_{k_many}_samples_latent_nocache", latent(stoch, k_many, cache=False)),
     ]
+    filled = None
+    if args.fill:        # the ego-frame LOPR with the entering cells from an own-frame LOPR (SEEN::fill=FILL)
+        from lopr_models.models.ego_fill import EgoFillConfig, EgoFilled
+
+        own = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr)
+        filled = EgoFilled(stoch, own, EgoFillConfig(motion=args.ego_frame)).eval()
+        cases += [("filled_stochastic", forecast(filled, 1)),
+                  (f"filled_stochastic_{k_many}_samples", forecast(filled, k_many))]
     for name, fn in cases:
         t = time_call(fn, device, args.runs, args.max_seconds)
         res[f"{name}_hz"] = t["hz"]
@@ -247,6 +255,11 @@ def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
     res["cache_speedup_end_to_end"] = res["stochastic_hz"] / res["stochastic_nocache_hz"]
     res["peak_memory_mb"] = memory_mb(stoch, obs, 1, cond, device)
     res[f"peak_memory_{k_many}_samples_mb"] = memory_mb(stoch, obs, k_many, cond, device)
+    if filled is not None:
+        res["filled_peak_memory_mb"] = memory_mb(filled, obs, 1, cond, device)
+        res[f"filled_peak_memory_{k_many}_samples_mb"] = memory_mb(filled, obs, k_many, cond, device)
+        say(f"  {device.type}: filled (ego-frame + own-frame LOPR): peak memory {res['filled_peak_memory_mb']:.1f} MiB "
+            f"(K=1), {res[f'filled_peak_memory_{k_many}_samples_mb']:.1f} MiB (K={k_many})")
     say(f"  {device.type}: VAE-GAN share (encode 5 + decode 15): {res['codec_seconds'] * 1000:.1f} ms; cache speed-up "
         f"{res['cache_speedup']:.2f}x (latent roll-out, K=1), {res[f'cache_speedup_{k_many}_samples']:.2f}x (K={k_many}), "
         f"{res['cache_speedup_end_to_end']:.2f}x end to end; peak memory {res['peak_memory_mb']:.1f} MiB (K=1), "
@@ -270,7 +283,13 @@ def main(argv=None) -> dict:
                     help="none | map_traj | all (maps, planned trajectory and six cameras; paper-size encoders)")
     ap.add_argument("--ego-frame", default="none", choices=("none", "constant_velocity", "planned"),
                     help="LOPRConfig.ego_frame: forecast in the last observed ego frame (issue 22)")
+    ap.add_argument("--decode", default="full", choices=("full", "residual"),
+                    help="LOPRConfig.decode: residual adds the decoded change to the last observed frame (needs --ego-frame)")
+    ap.add_argument("--fill", action="store_true",
+                    help="also time the ego-frame LOPR with the entering cells filled by an own-frame LOPR (needs --ego-frame)")
     args = ap.parse_args(argv)
+    if (args.decode != "full" or args.fill) and args.ego_frame == "none":
+        ap.error("--decode residual and --fill complete a forecast made in the last observed ego frame: give --ego-frame")
     say = reporter(args.json)
     torch.set_num_threads(args.threads)
     vae_cfg, vae_model = vaegan_config(args.vaegan)
@@ -288,6 +307,9 @@ def main(argv=None) -> dict:
             "stochastic_latent_nocache_hz", f"stochastic_{k}_samples_latent_hz", f"cache_speedup_{k}_samples",
             "cache_speedup_end_to_end", "codec_seconds", "codec_gflop", "codec_gflops", "matmul_gflops",
             "codec_bound_hz"]
+    if args.fill:
+        keys += ["filled_stochastic_hz", f"filled_stochastic_{k}_samples_hz", "filled_peak_memory_mb",
+                 f"filled_peak_memory_{k}_samples_mb"]
     cpu = results["cpu"] if "cpu" in results else None
     goals = {}
     if cpu is not None:
@@ -297,7 +319,8 @@ def main(argv=None) -> dict:
     if "cuda" in results:
         goals["cuda_stochastic_ge_100hz"] = results["cuda"]["stochastic_hz"] >= 100
     out = {"device": primary["device"], **{k: primary[k] for k in keys},
-           "vaegan": args.vaegan, "conditioning": args.conditioning, "ego_frame": args.ego_frame, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
+           "vaegan": args.vaegan, "conditioning": args.conditioning, "ego_frame": args.ego_frame, "decode": args.decode,
+           "fill": args.fill, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
            "parameters": primary["parameters"], "goals": goals, "results": results,
            "timed": "model.predict(observed (1, 5, 128, 128), horizon=15, num_samples=K) inside inference_mode: "
                     "VAE-GAN encode of 5 frames + latent roll-out + VAE-GAN decode of 15 * K frames; "
