@@ -89,10 +89,15 @@ def model_table_rows(recipe: dict, summary: dict, spec: dict) -> tuple[list[dict
                 trained = [n for n in (string_refs(src) if isinstance(src, str) else [])
                            if _stage_def(recipe, n).get("kind", "").startswith("train_")]
                 stage_name = trained[-1] if trained else None
+                training = _training(_stage_def(recipe, stage_name), stages.get(stage_name))
+                if isinstance(src, str) and "::fill=" in src and len(trained) > 1:
+                    # a filled forecast runs two trained models: its budget is the first's, its time both
+                    parts = [_training(_stage_def(recipe, n), stages.get(n)) for n in dict.fromkeys(trained)]
+                    training = {**parts[0], "train_min": round(sum(p.get("train_min", 0.0) for p in parts), 1)}
                 rows[r["name"]] = {"model": r["name"], "stochastic": r["stochastic"], "K": r["samples"],
                                    "params_m": r.get("params_m"), "hz": r["hz"], "memory_mb": r["memory_mb"],
                                    "is_recon": r.get("is_recon"), "is_recon_sem": r.get("is_recon_sem"),
-                                   **_training(_stage_def(recipe, stage_name), stages.get(stage_name))}
+                                   **training}
             row = rows[r["name"]]
             for h, m in sorted(r["horizons"].items(), key=lambda kv: int(kv[0])):
                 h = int(h)
