@@ -249,3 +249,13 @@ def test_a_stage_reached_through_two_recipes_is_one_stage():
     assert stages["lopr_ego_frame.store"] == {"kind": "_alias", "of": "table2.store"}
     assert stages["lopr_ego_frame.lopr_ego_cv"]["vaegan"] == "@lopr_ego_frame.vaegan"
     assert stages["lopr_ego_frame.vaegan"]["of"] == "table2.vaegan" and stages["vaegan"]["of"] == "table2.vaegan"
+
+
+def test_an_evaluate_stage_reads_split_all_as_every_scene(synth_store, tmp_path):
+    from lopr_models.recipes.stages import _evaluate
+
+    st = {"data": str(synth_store), "split": "all", "models": {"fixed_frame": "fixed_frame"}, "horizons": [2],
+          "samples": 1, "max_sequences": 1, "speed_runs": 1}
+    out = _evaluate(st, tmp_path)
+    assert out["table"]["fixed_frame"]["2"]["n"] == 1           # (a split named "all" does not exist)
+    assert json.loads((tmp_path / "results.json").read_text())["results"][0]["name"] == "fixed_frame"

@@ -115,7 +115,8 @@ def _evaluate(st: dict, out: Path) -> dict:
 
     horizons = tuple(int(h) for h in st.get("horizons", (15, 30)))
     labels = list(st["models"])
-    res = evaluate(st["data"], st.get("split"), [(k, st["models"][k]) for k in labels], horizons=horizons,
+    split = None if st.get("split") == "all" else st.get("split")        # "all", as in lopr eval --split all
+    res = evaluate(st["data"], split, [(k, st["models"][k]) for k in labels], horizons=horizons,
                    samples=int(st.get("samples", 10)), max_sequences=st.get("max_sequences"),
                    batch_size=int(st.get("batch_size", 4)), speed_runs=int(st.get("speed_runs", 3)),
                    gifs=int(st.get("gifs", 0)), out=out, device=st.get("device", "cpu"),
