@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Predictor", "check_frozen_dataclass", "require_predictor"]
+__all__ = ["Predictor", "check_frozen_dataclass", "require_predictor", "conditioning_for"]
 
 
 def check_frozen_dataclass(config: Any) -> None:
@@ -51,6 +51,13 @@ def check_training_window(name: str, observed, future, built_for: int) -> tuple[
     if t_fut < 1:
         raise ValueError(f"{name}: training needs at least one future frame")
     return t_obs, t_fut
+
+
+def conditioning_for(model: Any, conditioning: dict | None) -> dict:
+    """The entries of ``conditioning`` that ``model`` declares in its ``conditioning_keys`` (what a
+    wrapper passes on to the model inside it)."""
+    keys = getattr(model, "conditioning_keys", ())
+    return {k: v for k, v in (conditioning or {}).items() if k in keys}
 
 
 def require_predictor(model: Any, name: str = "") -> "Predictor":

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from ..ego_frame import STORE_RESOLUTION_M, future_poses, warp_frames
-from .base import Predictor
+from .base import Predictor, conditioning_for
 
 __all__ = ["EgoFillConfig", "EgoFilled", "ego_motion_of", "split_fill_spec", "FILL_OPTION"]
 
@@ -92,12 +92,8 @@ class EgoFilled(Predictor):
         if cond.get("pose") is None:
             raise ValueError("a filled ego-frame forecast (SEEN::fill=FILL) needs conditioning['pose'] (the window's "
                              "ego poses in the last observed frame; OGMSequenceDataset(trajectory=True) gives them)")
-
-        def inputs(model):
-            return {k: v for k, v in cond.items() if k in getattr(model, "conditioning_keys", ())}
-
-        seen = self.seen.predict(observed, horizon, num_samples, inputs(self.seen), generator)     # (B, K, F, H, W)
-        fill = self.fill.predict(observed, horizon, num_samples, inputs(self.fill), generator)
+        seen = self.seen.predict(observed, horizon, num_samples, conditioning_for(self.seen, cond), generator)
+        fill = self.fill.predict(observed, horizon, num_samples, conditioning_for(self.fill, cond), generator)
         pose = torch.as_tensor(cond["pose"], device=observed.device)
         mask = self.seen_mask(pose, observed.shape[1], horizon, tuple(observed.shape[-2:]))
         return torch.where(mask[:, None], seen, fill.to(seen.dtype))

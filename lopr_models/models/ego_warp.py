@@ -28,7 +28,7 @@ from torch import Tensor
 
 from ..registry import register_model
 from ..ego_frame import STORE_RESOLUTION_M, future_poses, planar, warp_frames  # noqa: F401  (planar: re-exported)
-from .base import Predictor
+from .base import Predictor, conditioning_for
 
 __all__ = ["EgoWarpConfig", "EgoWarp", "EgoCompensated", "parse_ego_option", "planar", "warp_last_frame"]
 
@@ -130,7 +130,7 @@ class EgoCompensated(Predictor):
         t_obs, cfg = observed.shape[1], self.config
         geometry = (cfg.resolution_m, tuple(cfg.ego_offset_m), cfg.unknown)
         aligned = to_last_observed(observed, pose[:, :t_obs], *geometry)
-        inner_cond = {k: v for k, v in (conditioning or {}).items() if k in getattr(self.inner, "conditioning_keys", ())}
+        inner_cond = conditioning_for(self.inner, conditioning)
         pred = self.inner.predict(aligned, horizon, num_samples, inner_cond, generator)        # (B, K, F, H, W)
         b, k = pred.shape[:2]
         future = future_poses(pose, t_obs, horizon, cfg.motion)                               # (B, F, 3, 3)

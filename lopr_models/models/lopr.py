@@ -460,22 +460,22 @@ CONDITIONED_VARIANTS = {k: {m: bool(v) for m, v in d.items()} for k, d in CONDIT
 def parse_decode_option(options: str) -> dict:
     """``"decode=residual[&threshold=T]"`` or ``"decode=full"`` (a model spec's options) -> the
     ``LOPRConfig`` fields they set; one-line errors."""
+    bad = ValueError(f"model option {options!r}: expected decode=residual[&threshold=T] or decode=full")
+    names = {"decode": "decode", "threshold": "change_threshold"}
     fields: dict = {}
     for part in options.split("&"):
         key, sep, value = part.partition("=")
-        if key == "decode" and sep and value in DECODES and "decode" not in fields:
-            fields["decode"] = value
-        elif key == "threshold" and sep and "change_threshold" not in fields:
-            try:
-                fields["change_threshold"] = float(value)
-            except ValueError:
-                break
-        else:
-            break
-    else:
-        if "decode" in fields:
-            return fields
-    raise ValueError(f"model option {options!r}: expected decode=residual[&threshold=T] or decode=full")
+        if not sep or key not in names or names[key] in fields:
+            raise bad
+        fields[names[key]] = value
+    if fields.get("decode") not in DECODES:
+        raise bad
+    if "change_threshold" in fields:
+        try:
+            fields["change_threshold"] = float(fields["change_threshold"])
+        except ValueError:
+            raise bad from None
+    return fields
 
 
 def _register_variants(cls):
