@@ -8,6 +8,7 @@ scenes that are already complete, so a killed build resumes where it stopped.
 """
 from __future__ import annotations
 
+import gc
 import os
 import shutil
 import time
@@ -300,6 +301,18 @@ def load_kernels() -> None:
     encode_ogm(fusion.update(m.measurement, se2(0.5, 0.0, 0.1)))
 
 
+def _preload_for_fork() -> None:
+    """What a forked worker should inherit instead of redoing: the compiled kernels and the Zarr
+    modules (0.3 s and 0.2 s of CPU per worker otherwise). Then ``gc.freeze()``, as the ``gc`` docs
+    advise before a fork: the inherited objects leave the collector's generations, so a worker's
+    collections neither touch nor copy their pages. The caller unfreezes once the workers exist.
+    Zarr is only imported here; its IO thread starts with the first store access, after the fork."""
+    load_kernels()
+    from .store import _zarr
+    _zarr()
+    gc.freeze()
+
+
 def _worker_start(threads: int) -> None:
     """A build worker's one-off start-up: cap its thread pools, load the compiled kernels."""
     try:
@@ -348,16 +361,19 @@ class LocalExecutor:
             return self
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
-        if self.start_method == "fork":
-            load_kernels()                       # once, here: every forked worker inherits them
+        forking = self.start_method == "fork"
+        if forking:
+            _preload_for_fork()
         saved = {k: os.environ.get(k) for k in THREAD_ENV}
         os.environ.update({k: str(self.threads) for k in THREAD_ENV})
         try:                                     # children copy the environment at start
             self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context(self.start_method),
                                              initializer=_worker_start, initargs=(self.threads,))
             for _ in range(self.workers):
-                self._pool.submit(int)           # starts the workers now
+                self._pool.submit(int)           # starts the workers now (a fork pool starts them all at once)
         finally:
+            if forking:
+                gc.unfreeze()
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)

@@ -112,3 +112,41 @@ def test_an_in_process_build_leaves_the_callers_torch_threads_as_they_were(spec,
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def _inherited_state() -> tuple[bool, bool, int]:
+    import gc
+    from ogmkit.kernels.raycast import ism_state_kernel
+    return "zarr" in sys.modules, bool(ism_state_kernel.signatures), gc.get_freeze_count()
+
+
+def test_forked_workers_inherit_the_kernels_and_zarr_and_the_parent_unfreezes():
+    """A worker forked from the warm main process must not import Zarr or load Numba's target again
+    (0.2 s and 0.3 s of CPU per worker); the parent's objects are frozen only while it forks."""
+    import gc
+    if sys.platform != "linux":
+        pytest.skip("fork workers are the Linux default")
+    before = gc.get_freeze_count()
+    ex = LocalExecutor(2, threads=1, start_method="fork").start()
+    try:
+        assert gc.get_freeze_count() == before
+        has_zarr, compiled, frozen = ex._pool.submit(_inherited_state).result()
+        assert has_zarr and compiled and frozen > 0
+    finally:
+        ex.close()
+
+
+def test_the_cli_freezes_the_collector_only_when_it_is_the_program(tmp_path):
+    """``gc.freeze()`` on the way out skips the shutdown collections of a command's process; an
+    in-process call (a test, a notebook) must keep its collector as it was."""
+    import gc
+    from ogmkit.cli.main import main
+    before = gc.get_freeze_count()
+    with pytest.raises(SystemExit) as e:
+        main(["validate", str(tmp_path / "absent.zarr")])
+    assert e.value.code == 1 and gc.get_freeze_count() == before     # 1: the store has faults
+    code = "import gc, sys; from ogmkit.cli.errors import run_cli; import typer; app = typer.Typer(); " \
+           "app.command()(lambda: None); sys.argv = ['x']; \n" \
+           "try:\n    run_cli(app, 'x')\nexcept SystemExit:\n    print(gc.get_freeze_count() > 0)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "True"

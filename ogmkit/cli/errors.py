@@ -10,6 +10,7 @@ text; only its last line, the original message, is printed.
 """
 from __future__ import annotations
 
+import gc
 import os
 import re
 import sys
@@ -70,6 +71,11 @@ def run_cli(app: Callable, prog: str, argv: Sequence[str] | None = None, env: st
     try:
         _run(app, prog, args, debug)
     finally:
+        if argv is None:
+            # The process ends here. Its shutdown runs garbage collections over every object
+            # Numba, Zarr or torch made (0.2 s per command with the build's kernels loaded);
+            # frozen objects are skipped. Not for in-process calls (tests): those go on living.
+            gc.freeze()
         if before is None:
             os.environ.pop("OGMKIT_DEBUG", None)
         else:
