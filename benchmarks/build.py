@@ -16,7 +16,7 @@ frame (``cpu_s_per_frame_*``), ``speedup_2_workers`` = wall(1) / wall(2). Fresh 
 that is what a user runs: the table reading and the workers' start-up count. The same on
 ``--scaling-large-scenes`` scenes (default 8, the ``*_8_scenes`` figures), and from the two sizes
 the fixed cost of a build (``fixed_s_1_worker``: interpreter, imports, kernels, exit), which bounds
-the speed-up of a small build (Amdahl).
+the speed-up of a small build (Amdahl): ``speedup_bound_2_workers`` = (fixed + 2 x scene) / (fixed + scene).
 
 Trainval-sized tables (``--trainval-fixture``, off by default: several GB of memory and minutes):
 :mod:`trainval_tables` copies the demo dataroot's tables to nuScenes trainval's row counts
@@ -139,7 +139,10 @@ def worker_scaling(tmp: Path, repeats: int, large_scenes: int) -> dict:
         res.update(_scaling_on(demo_dataroot(tmp, 20.0, large_scenes), tmp, 400 * large_scenes, repeats, suffix))
         per_scene = (res["wall_s_1_worker" + suffix] - res["wall_s_1_worker"]) / (large_scenes - 2)
         res["wall_s_per_scene_1_worker"] = round(per_scene, 3)
-        res["fixed_s_1_worker"] = round(res["wall_s_1_worker"] - 2 * per_scene, 2)
+        fixed = res["wall_s_1_worker"] - 2 * per_scene
+        res["fixed_s_1_worker"] = round(fixed, 2)
+        # Amdahl: the most two workers could gain on two equal scenes with this fixed part
+        res["speedup_bound_2_workers"] = round((fixed + 2 * per_scene) / (fixed + per_scene), 3)
     return res
 
 
