@@ -21,7 +21,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "MOTIONS", "STORE_RESOLUTION_M"]
+__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "MOTIONS", "STORE_RESOLUTION_M",
+           "grid_geometry"]
 
 MOTIONS = ("constant_velocity", "planned")
 #: the cell size of the stores ``ogmkit build`` writes by default (ogmkit.grid.GridSpec)
@@ -36,6 +37,14 @@ def planar(pose: Tensor) -> Tensor:
     out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
     out[..., 0, 2], out[..., 1, 2], out[..., 2, 2] = pose[..., 0, 3], pose[..., 1, 3], 1.0
     return out
+
+
+def grid_geometry(grid) -> tuple[float, tuple[float, float]]:
+    """``(resolution_m, ego_offset_m)`` of an :class:`ogmkit.grid.GridSpec`: what the warps need."""
+    res = float(grid.resolution_m)
+    if not res > 0:
+        raise ValueError(f"a grid's cell size must be positive, got {grid.resolution_m}")
+    return res, tuple(float(v) for v in grid.ego_offset_m)
 
 
 def warp_frames(frames: Tensor, source_from_target: Tensor, res: float, offset: tuple = (0.0, 0.0),

@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .models.base import Predictor, require_predictor
+from .models.base import Predictor, require_predictor, use_grid
 
 __all__ = ["Forecaster", "is_latent_model", "open_forecaster"]
 
@@ -77,12 +77,17 @@ class Forecaster:
             values), the layout oneDNN runs the VAE-GAN's narrow convolutions fastest in on CPU (a
             timing while building this, not a recipe figure); results agree with the default layout
             to about 1e-6.
+        grid: the stream's :class:`ogmkit.grid.GridSpec`; the models that move grids with the ego (the
+            ego warps, ``::ego=``, ``::fill=``, an ego-frame LOPR) use its cell size and ego offset
+            (``None``: the build's default grid).
     """
 
     def __init__(self, predictor: Predictor, observed: int = 5, rate_hz: float = 10.0, samples: int = 1,
                  horizon: int = 15, seed: int = 0, quantize: bool = True, rate_tolerance: float = 0.25,
-                 channels_last: bool = True, steps=None):
+                 channels_last: bool = True, steps=None, grid=None):
         self.predictor = require_predictor(predictor).eval()
+        if grid is not None:                     # the stream's GridSpec: where the ego warps get cell sizes
+            use_grid(self.predictor, grid)
         self.steps = None if steps is None else [int(k) for k in steps]
         if self.steps is not None and (not self.steps or not all(1 <= k <= horizon for k in self.steps)):
             raise ValueError(f"steps must be future frames in 1..{horizon}, got {steps!r}")

@@ -205,7 +205,8 @@ def replay_scene(spec: SourceSpec, scene: str, out: str | Path | None = None, mo
     resets: list = []
     stream = OccupancyStream.from_build_config(cfg, on_reset=resets.append)
     fc, label = (None, "") if model is None else _forecaster(model, threads, observed=observed, rate_hz=rate_hz,
-                                                             samples=samples, horizon=horizon, seed=seed)
+                                                             samples=samples, horizon=horizon, seed=seed,
+                                                             grid=cfg.grid)
     painter = GridPainter(cfg.grid, zoom)
     video = _VideoSink(Path(out), info.rate_hz or rate_hz) if out else None
     rec = _SceneRecorder(rerun, src, scene, info, cfg, cameras, maps, fc is not None) if rerun is not None else None

@@ -153,3 +153,52 @@ def test_the_fixed_frame_in_the_last_observed_ego_frame_is_the_ego_warp(option, 
         load_model("fixed_frame::ego=sideways")
     with pytest.raises(ValueError, match="conditioning\\['pose'\\]"):
         model.predict(observed, 5, 1)
+
+
+def _coarse_window(res: float, cells_per_frame: int, frames: int):
+    """A drive forward on a world of ``res``-metre cells: all its grids and world-from-ego poses."""
+    world = world_scene(np.random.default_rng(1))
+    pos = np.arange(frames) * cells_per_frame
+    grids = np.stack([ego_view(world, 150 - int(p), 100) for p in pos])
+    return grids, np.stack([pose(p * res) for p in pos])
+
+
+def test_the_warps_take_the_cell_size_of_the_store_they_forecast():
+    """On a store of 0.5 m cells, the default (1/3 m) geometry moves each frame by 4.5 cells instead of
+    3; use_grid gives every part of a model (wrapped and filled ones too) the store's geometry."""
+    from ogmkit.grid import GridSpec
+    from lopr_models.checkpoint import load_model
+    from lopr_models.models.base import use_grid
+
+    grids, world_poses = _coarse_window(0.5, 3, 10)
+    last_inv = np.linalg.inv(world_poses[4])
+    poses = torch.tensor(np.stack([last_inv @ p for p in world_poses]))[None]
+    observed, truth = torch.tensor(grids[:5])[None].float(), grids[5:]
+    grid = GridSpec(shape=(H, W), resolution_m=0.5)
+    default = create_model("ego_warp_cv").predict(observed, 5, conditioning={"pose": poses})[0, 0].numpy()
+    adopted = use_grid(create_model("ego_warp_cv"), grid)
+    out = adopted.predict(observed, 5, conditioning={"pose": poses})[0, 0].numpy()
+    for k in range(5):
+        seen = ~_entered(3 * (k + 1))
+        np.testing.assert_array_equal(out[k][seen], truth[k][seen])
+        assert not np.array_equal(default[k][seen], truth[k][seen])
+    nested = use_grid(load_model("fixed_frame::ego=cv::fill=ego_warp_plan"), grid)
+    assert nested.config.resolution_m == nested.seen.config.resolution_m == nested.fill.config.resolution_m == 0.5
+    lopr = use_grid(create_model("lopr_tiny", ego_frame="constant_velocity"),
+                    GridSpec(shape=(H, W), resolution_m=0.25, ego_offset_m=(-2.0, 0.0)))
+    assert lopr.ego_geometry == (0.25, (-2.0, 0.0))
+
+
+def test_the_harness_gives_the_models_the_stores_grid(tmp_path):
+    from ogmkit.grid import GridSpec
+    from ogmkit.store import write_scene
+    from lopr_models.evaluation import evaluate
+
+    grids, world_poses = _coarse_window(0.5, 2, 24)
+    store = tmp_path / "coarse.zarr"
+    write_scene(store, "drive", (grids * 254).round().astype(np.uint8), world_poses,
+                np.arange(24, dtype=np.int64) * 100_000, grid=GridSpec(shape=(H, W), resolution_m=0.5))
+    warp = create_model("ego_warp_cv")
+    res = evaluate(store, None, [("ego_warp_cv", warp)], horizons=(15,), samples=1, batch_size=2,
+                   speed_runs=1, recon_frames=None)
+    assert res[0].horizons[15].n_sequences > 0 and warp.config.resolution_m == 0.5

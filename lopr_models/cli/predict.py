@@ -40,7 +40,7 @@ def predict(
     from ..checkpoint import describe_model, load_model
     from ..data.windows import OGMSequenceDataset
     from ..metrics import image_similarity
-    from ..models.base import require_predictor
+    from ..models.base import require_predictor, use_grid
     from ..registry import UnknownModelError
     from ..training.device import resolve_device
 
@@ -60,6 +60,7 @@ def predict(
                                 cameras="camera" in keys, location="location" in keys)
     except (KeyError, ValueError) as e:
         fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+    use_grid(net, ds.grid)
     info = ds.scene_info[(0, scene)]
     stride, n = info["stride"], info["n_frames"]
     if start >= len(ds):

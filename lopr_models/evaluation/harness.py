@@ -43,7 +43,7 @@ import torch
 from .. import metrics as M
 from ..checkpoint import describe_model, load_model
 from ..data.windows import NoWindowsError, OGMSequenceDataset
-from ..models.base import require_predictor
+from ..models.base import require_predictor, use_grid
 from .profiling import measure_memory, measure_speed
 
 __all__ = ["HorizonMetrics", "ModelResult", "evaluate", "paired_difference", "CONDITIONING_KEYS"]
@@ -203,6 +203,9 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
             for r in results:
                 r.horizons[int(h)] = HorizonMetrics(int(h), observed, note=str(e))
             continue
+        if grid is None:
+            for _, _, model in loaded:
+                use_grid(model, ds.grid)          # the ego warps move cells by the store's cell size
         grid = ds.grid
         evaluated = True
         n = len(ds)

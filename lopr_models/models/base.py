@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Predictor", "check_frozen_dataclass", "require_predictor", "conditioning_for"]
+__all__ = ["Predictor", "check_frozen_dataclass", "require_predictor", "conditioning_for", "use_grid"]
 
 
 def check_frozen_dataclass(config: Any) -> None:
@@ -156,3 +156,17 @@ class Predictor(nn.Module, abc.ABC):
 
     def extra_repr(self) -> str:
         return repr(self.config)
+
+
+def use_grid(model: nn.Module, grid) -> nn.Module:
+    """Give every part of ``model`` that moves grids with the ego (the ego warps, ``MODEL::ego=``,
+    ``::fill=``, a LOPR with ``ego_frame``) the geometry of the store it forecasts: ``grid``, an
+    :class:`ogmkit.grid.GridSpec` (cell size, ego offset). Without it those parts assume the build's
+    default grid (1/3 m cells, ego at the centre), which for a store built otherwise moves every
+    cell by the wrong distance. Parts without geometry are left alone. Returns ``model``."""
+    for part in model.modules():
+        adopt = getattr(part, "adopt_grid", None)
+        if adopt is not None:
+            adopt(grid)
+    return model
+

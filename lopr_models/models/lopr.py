@@ -505,6 +505,10 @@ class LOPR(Predictor):
             raise TypeError(f"LOPR takes a LOPRConfig, got {type(config).__name__}")
         cfg = config
         self.kv_cache = True
+        from ..ego_frame import STORE_RESOLUTION_M
+        #: (cell size m, ego offset m) of the grids an ego-frame LOPR moves; the build's default until
+        #: :meth:`adopt_grid` (``use_grid``) gives the store's
+        self.ego_geometry: tuple = (STORE_RESOLUTION_M, (0.0, 0.0))
         self.conditioning_keys = ("location",) if cfg.use_location else ()
         cc = cfg.conditioning
         if cc is not None:           # what the evaluation harness must load and pass
@@ -1001,6 +1005,12 @@ class LOPR(Predictor):
         return self
 
     # ------------------------------------------------------------------------------ ego frame
+    def adopt_grid(self, grid) -> None:
+        """Move grids with the store's cell size and ego offset (:func:`~lopr_models.models.base.use_grid`)."""
+        from ..ego_frame import grid_geometry
+
+        self.ego_geometry = grid_geometry(grid)
+
     def _window_pose(self, cond: dict) -> Tensor:
         pose = cond.get("pose")
         if pose is None:
@@ -1011,15 +1021,15 @@ class LOPR(Predictor):
     def to_ego_frame(self, frames: Tensor, pose: Tensor) -> Tensor:
         """``frames`` ``(B, T, H, W)`` seen from the last observed ego frame, given their poses in it
         ``(B, T, 4, 4)`` (the training windows, observed and future frames, are moved the same way)."""
-        from ..ego_frame import STORE_RESOLUTION_M, to_last_observed
+        from ..ego_frame import to_last_observed
 
-        return to_last_observed(frames, pose, STORE_RESOLUTION_M)
+        return to_last_observed(frames, pose, *self.ego_geometry)
 
     def _to_future_frames(self, out: Tensor, pose: Tensor, t_obs: int) -> Tensor:
         """Forecasts ``(B, K, F, H, W)`` in the last observed frame -> each in its future ego frame."""
-        from ..ego_frame import STORE_RESOLUTION_M, future_poses, warp_frames
+        from ..ego_frame import future_poses, warp_frames
 
         b, k, f = out.shape[:3]
         fut = future_poses(pose, t_obs, f, self.config.ego_frame)
         fut = fut[:, None].expand(b, k, *fut.shape[1:]).reshape(b * k, *fut.shape[1:])
-        return warp_frames(out.reshape(b * k, *out.shape[2:]), fut, STORE_RESOLUTION_M).view(out.shape).to(out.dtype)
+        return warp_frames(out.reshape(b * k, *out.shape[2:]), fut, *self.ego_geometry).view(out.shape).to(out.dtype)

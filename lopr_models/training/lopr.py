@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from ..checkpoint import checkpoint_model_config, load_checkpoint
+from ..models.base import use_grid
 from ..objectives.lopr import KLSchedule, LOPRLossConfig, decoded_bce, lopr_loss, pick_decoded_frames
 from ..registry import ConfigError, check_config, config_from_dict, config_to_dict
 from .config import (RESUME_MUTABLE, ConfigMismatch, EngineConfig, apply_overrides, config_diff, read_config_file,
@@ -439,7 +440,7 @@ def train_lopr(data: str | os.PathLike, latents: str | os.PathLike | None, vaega
             trainer.note(f"warning: resuming with data {store} / {lat_path}, the run was trained on "
                          f"{state['data'].get('store')} / {state['data'].get('latents')}")
         ds = _dataset(m_cfg, l_cfg, t_cfg, store, lat_path, split, scenes)
-        model = _build_model(trainer, ckpt, state, m_cfg, t_cfg, vaegan_model, ds, lat_path)
+        model = use_grid(_build_model(trainer, ckpt, state, m_cfg, t_cfg, vaegan_model, ds, lat_path), ds.grid)
         del vaegan_model
         if trainer.dist.rank > 0:
             torch.manual_seed(_rank_seed(t_cfg.seed, trainer.dist.rank, 0))
