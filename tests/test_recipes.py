@@ -259,3 +259,39 @@ def test_an_evaluate_stage_reads_split_all_as_every_scene(synth_store, tmp_path)
     out = _evaluate(st, tmp_path)
     assert out["table"]["fixed_frame"]["2"]["n"] == 1           # (a split named "all" does not exist)
     assert json.loads((tmp_path / "results.json").read_text())["results"][0]["name"] == "fixed_frame"
+
+
+def test_a_failed_stage_is_said_at_once_and_no_stage_starts_after_it(tmp_path):
+    """A stage's error used to surface only when every running stage had finished (an hour of
+    training later); it is said the moment it happens, no new stage starts, the running one finishes
+    and stays done, and the run then raises the stage's error."""
+    (tmp_path / "benchmarks").mkdir()
+    (tmp_path / "benchmarks" / "fail.py").write_text("import sys; sys.exit(3)\n")
+    (tmp_path / "benchmarks" / "slow.py").write_text(
+        "import json, sys, time, pathlib\n"
+        "flag = pathlib.Path(sys.argv[-1])\n"
+        "for _ in range(600):\n"
+        "    if flag.exists(): break\n"
+        "    time.sleep(0.05)\n"
+        "print(json.dumps({'waited': flag.exists()}))\n")
+    (tmp_path / "recipes").mkdir()
+    flag = tmp_path / "failure_was_said"
+    r = tmp_path / "recipes" / "fail.json"
+    r.write_text(json.dumps({"documents": [], "stages": {
+        "slow": {"kind": "benchmark", "script": "benchmarks/slow.py", "args": [str(flag)]},
+        "broken": {"kind": "benchmark", "script": "benchmarks/fail.py"},
+        "later": {"kind": "benchmark", "script": "benchmarks/slow.py", "args": ["@broken/x"]}}}))
+    said = []
+
+    def say(m):
+        said.append(m)
+        if m.startswith("broken: failed"):
+            flag.write_text("")                 # lets the slow stage end: it ends only after this line
+
+    with pytest.raises(RuntimeError, match="fail.py failed \\(exit 3\\)"):
+        run_recipe(r, tmp_path / "out", jobs=2, say=say)
+    failure = next(m for m in said if m.startswith("broken: failed"))
+    assert "waiting for slow to finish" in failure
+    assert said.index(failure) < said.index(next(m for m in said if m.startswith("slow: done")))
+    assert not any(m.startswith("later") for m in said)
+    assert json.loads((tmp_path / "out" / "slow" / "stage.json").read_text())["output"]["waited"] is True

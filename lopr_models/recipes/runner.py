@@ -53,6 +53,17 @@ class _InProcess:
         return fut
 
 
+def _failure_line(name: str, error: BaseException, running: list[str]) -> str:
+    """What the runner says the moment a stage fails: the error, and what it still waits for."""
+    from ogmkit.cli.errors import one_line
+
+    line = f"{name}: failed: {one_line(error)}"
+    if running:
+        line += (f"; no stage starts now; waiting for {', '.join(running)} to finish (their results are kept; "
+                 "Ctrl-C stops them, and a rerun resumes)")
+    return line
+
+
 def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "full", jobs: int = 1,
                threads: int = 1, reuse: Mapping[str, str] | None = None, stores: Mapping[str, str] | None = None,
                publish: str | os.PathLike | None = None, only: list[str] | None = None,
@@ -98,9 +109,10 @@ def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "ful
                                   initargs=(os.getpid(),)) if jobs > 0 \
         else _InProcess()
     jobs = max(1, jobs)
+    failed: dict[str, BaseException] = {}
     with pool_cm as pool:
-        while pending or running:
-            for n in list(pending):
+        while (pending and not failed) or running:
+            for n in ([] if failed else list(pending)):     # after a failure no stage starts
                 st = stages[n]
                 deps = refs(st) | ({st["of"]} if st["kind"] == "_alias" else set())
                 if not deps <= set(outputs):
@@ -118,15 +130,22 @@ def run_recipe(path: str | os.PathLike, out: str | os.PathLike, size: str = "ful
                 say(f"{n}: started ({st['kind']})")
                 running[pool.submit(run_stage, st["kind"], resolved, str(out / n), threads)] = n
             if not running:
-                if pending:
+                if pending and not failed:
                     raise RecipeError(f"{recipe['_path']}: stages {pending} wait on each other")
                 break
             finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for fut in finished:
                 n = running.pop(fut)
-                done = fut.result()            # a failed stage stops the recipe; finished stages stay done
+                try:
+                    done = fut.result()
+                except Exception as e:  # noqa: BLE001  (said now, raised once the running stages end)
+                    failed[n] = e
+                    say(_failure_line(n, e, list(running.values())))
+                    continue
                 outputs[n], info[n] = done["output"], done
                 say(f"{n}: done in {done['seconds']:.0f} s")
+    if failed:
+        raise next(iter(failed.values()))       # the first failure; every finished stage stays done
     summary = {"recipe": recipe["name"], "file": recipe["_path"], "size": size, "about": recipe.get("about", ""),
                "documents": recipe.get("documents", []), "stages": info,
                "wall_seconds_this_session": round(time.perf_counter() - t0, 1)}
