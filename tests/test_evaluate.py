@@ -221,3 +221,39 @@ def test_is_recon_column_for_models_with_a_latent_space(synth_store, tmp_path):
     assert "IS_recon" in table
     rows = list(_csv.DictReader(open(paths["csv"])))
     assert rows[0]["is_recon"] == "" and float(rows[1]["is_recon"]) > 0
+
+
+def test_an_interrupted_evaluation_resumes_after_its_last_batch(synth_store, tmp_path):
+    """Killed on its third batch, the evaluation resumes after the second (OUT/.eval_progress) and
+    gives what an uninterrupted run gives, the stochastic model's samples included; the progress is
+    removed at the end, and another evaluation in the same folder starts over."""
+    kw = dict(horizons=(15,), samples=3, max_sequences=6, batch_size=2, speed_runs=1, recon_frames=None, gifs=1)
+    whole = evaluate(synth_store, "train", [("noisy", _Noisy(_NoisyConfig()))], out=tmp_path / "a", **kw)[0]
+    assert whole.horizons[15].n_sequences == 6
+
+    def interrupted(out, **changes):
+        noisy, calls = _Noisy(_NoisyConfig()), []
+        real = noisy.predict
+
+        def dies_on_the_third_batch(*a, **k):
+            calls.append(1)
+            if len(calls) == 3:
+                raise KeyboardInterrupt
+            return real(*a, **k)
+        noisy.predict = dies_on_the_third_batch
+        with pytest.raises(KeyboardInterrupt):
+            evaluate(synth_store, "train", [("noisy", noisy)], out=out, **{**kw, **changes})
+        del noisy.predict
+        return noisy
+
+    noisy = interrupted(tmp_path / "b")
+    said = []
+    resumed = evaluate(synth_store, "train", [("noisy", noisy)], out=tmp_path / "b", progress=said.append, **kw)[0]
+    assert any("resuming after 4 of 6 windows" in m for m in said), said
+    assert resumed.horizons[15].is_per_sequence == whole.horizons[15].is_per_sequence
+    assert resumed.horizons[15].mse_mean == whole.horizons[15].mse_mean and len(resumed.gifs) == 1
+    assert not (tmp_path / "b" / ".eval_progress").exists()
+    noisy = interrupted(tmp_path / "c")
+    said = []
+    evaluate(synth_store, "train", [("noisy", noisy)], out=tmp_path / "c", progress=said.append, **{**kw, "samples": 2})
+    assert not any("resuming" in m for m in said)

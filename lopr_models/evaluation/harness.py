@@ -18,6 +18,9 @@ sequence:
 
 Each figure is reported as mean +- standard error over the sequences (:func:`metrics.summarize`).
 
+With ``out`` given, an interrupted evaluation resumes after its last finished batch, with the same
+figures (:mod:`lopr_models.evaluation.progress`).
+
 Speed and memory (:mod:`lopr_models.evaluation.profiling`): one prediction of ``speed_horizon`` (15) frames,
 one sample, batch 1, on a real observed window.
 
@@ -45,6 +48,7 @@ from ..checkpoint import describe_model, load_model
 from ..data.windows import NoWindowsError, OGMSequenceDataset
 from ..models.base import require_predictor, use_grid
 from .profiling import measure_memory, measure_speed
+from .progress import EvalProgress, model_digest
 
 __all__ = ["HorizonMetrics", "ModelResult", "evaluate", "paired_difference", "CONDITIONING_KEYS"]
 
@@ -189,6 +193,11 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
                            weights=getattr(model, "weights_used", "raw" if src != "registry" else "init"))
                for label, src, model in loaded]
     gif_dir = Path(out) / "gifs" if (out is not None and gifs > 0) else None
+    tracker = None if out is None else EvalProgress(out, dict(
+        store=str(Path(store).resolve()), split=split, split_kind=split_kind, observed=observed,
+        horizons=[int(h) for h in horizons], samples=samples, rate_hz=rate_hz, window_step=window_step,
+        max_sequences=max_sequences, batch_size=batch_size, seed=seed, device=str(device), gifs=gifs,
+        models=[(label, model_digest(model)) for label, _, model in loaded]))
     speed_input, speed_h, speed_cond = None, 0, {}
     grid = None
     evaluated = False
@@ -218,7 +227,17 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         accs = [_Acc() for _ in loaded]
         pos = 0
         gens = [torch.Generator(device=device).manual_seed(seed) for _ in loaded]
-        for batch in _batches(ds, idx, batch_size, workers):
+        saved = tracker.load(h) if tracker is not None else None
+        if saved is not None and saved["windows"] == len(idx):       # an interrupted run of this evaluation
+            accs, pos = saved["accs"], saved["pos"]
+            for g, state in zip(gens, saved["generators"]):
+                g.set_state(state)
+            for r, made in zip(results, saved["gifs"]):
+                r.gifs = list(made)
+            if saved["speed"] is not None:
+                speed_input, speed_h, speed_cond = saved["speed"]
+            say(f"{observed}->{h}: resuming after {pos} of {len(idx)} windows ({tracker.dir})")
+        for batch in _batches(ds, idx[pos:], batch_size, workers):
             ogm = batch["ogm"]
             obs, target = ogm[:, :observed], ogm[:, observed:].numpy()
             if speed_input is None or h > speed_h:            # the longest window: every model can forecast from it
@@ -261,6 +280,10 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
                                               f"IS {best[b].mean():.2f}")
                         results[mi].gifs.append(str(f))
             pos += B
+            if tracker is not None:
+                tracker.save(h, dict(windows=len(idx), pos=pos, accs=accs, generators=[g.get_state() for g in gens],
+                                     gifs=[list(r.gifs) for r in results],
+                                     speed=None if speed_input is None else (speed_input, speed_h, speed_cond)))
         for mi, r in enumerate(results):
             a = accs[mi]
             hm = HorizonMetrics(int(h), observed, n_sequences=len(a.is_seq), samples=r.samples)
@@ -311,4 +334,6 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         s = measure_memory(model, speed_input, horizon=timed_h, conditioning=cond)
         r.memory_mb, r.memory_kind = s["memory_mb"], s["memory_kind"]
         say(f"  {label}: {r.hz:.1f} Hz, {r.memory_mb:.1f} MB")
+    if tracker is not None:
+        tracker.finish()
     return results
