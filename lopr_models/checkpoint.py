@@ -421,29 +421,13 @@ def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
         (seen, s_src), (fill, f_src) = describe_model(filled[0]), describe_model(filled[1])
         return f"{seen}+fill:{fill}", f"{s_src}::fill={f_src}"
     base, sep, options = str(spec).partition("::")
-    if sep and options.startswith("ego="):       # run in the last observed ego frame (load_model)
-        from .models.ego_warp import parse_ego_option
+    if sep:                                      # "BASE::OPTIONS" (lopr_models.spec_options)
+        from .spec_options import spec_option
 
-        motion = parse_ego_option(options)
+        option = spec_option(str(spec), options)
+        suffix = option.label(option.parse(options))
         label, source = describe_model(base)
-        tag = "cv" if motion == "constant_velocity" else "plan"
-        return f"{label}+ego:{tag}", f"{base if source == 'registry' else source}::{options}"
-    if sep and options.startswith("decode="):    # a LOPR decoding by another rule (load_model)
-        from .models.lopr import parse_decode_option
-
-        fields = parse_decode_option(options)
-        label, source = describe_model(base)
-        tag = fields["decode"] + (f"@{fields['change_threshold']:g}" if fields.get("change_threshold") else "")
-        return f"{label}+decode:{tag}", f"{base if source == 'registry' else source}::{options}"
-    if sep:                     # a forecast refined by a diffusion decoder (load_model)
-        from .extras import diffusion_decoder_module
-        from .models.refined import parse_refinement, refined_label
-        cfg = parse_refinement(options)
-        diffusion_decoder_module()                  # a missing extra fails here, before any data is read
-        if not Path(cfg.decoder).exists():
-            raise FileNotFoundError(f"diffusion decoder {cfg.decoder} does not exist (in model spec {str(spec)!r})")
-        label, source = describe_model(base)
-        return refined_label(label, cfg), f"{base if source == 'registry' else source}::{options}"
+        return label + suffix, f"{base if source == 'registry' else source}::{options}"
     p = Path(spec)
     if p.exists():
         ck = resolve_checkpoint(p)
@@ -479,32 +463,12 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
         model.model_label = describe_model(spec)[0]
         return model
     base, sep, options = str(spec).partition("::")
-    if sep and options.startswith("ego="):       # "RUN::ego=cv": forecasting in the last observed ego frame
-        from .models.ego_warp import EgoCompensated, EgoWarpConfig, parse_ego_option
+    if sep:                                      # "BASE::OPTIONS" (lopr_models.spec_options)
+        from .spec_options import spec_option
 
-        motion = parse_ego_option(options)
-        model = EgoCompensated(load_model(base, device, weights, **overrides), EgoWarpConfig(motion=motion)).eval()
-        model.model_label = describe_model(spec)[0]
-        return model
-    if sep and options.startswith("decode="):    # "RUN::decode=residual": a LOPR's forecast decoded as a change
-        from .models.lopr import LOPR, parse_decode_option
-
-        fields = parse_decode_option(options)
-        model = load_model(base, device, weights, **overrides)
-        if not isinstance(model, LOPR):
-            raise ValueError(f"model option {options!r} applies to a LOPR, {base} is a {type(model).__name__}")
-        model = model.with_decode(**fields).eval()
-        model.model_label = describe_model(spec)[0]
-        return model
-    if sep:                     # "RUN::diffusion=DECODER&sampler=ddim&steps=10": refined by the diffusion decoder
-        from .extras import diffusion_decoder_module
-        from .models.refined import DiffusionRefined, parse_refinement
-        cfg = parse_refinement(options)
-        diffusion_decoder = diffusion_decoder_module()         # registers the decoder (diffusers: an optional extra)
-        decoder = load_checkpoint(resolve_checkpoint(Path(cfg.decoder)), device=device, weights=weights)
-        if not isinstance(decoder, diffusion_decoder.DiffusionDecoder):
-            raise ValueError(f"{cfg.decoder} holds a {type(decoder).__name__}, not a diffusion decoder")
-        model = DiffusionRefined(load_model(base, device, weights, **overrides), decoder, cfg).eval()
+        option = spec_option(str(spec), options)
+        settings = option.parse(options)
+        model = option.wrap(load_model(base, device, weights, **overrides), settings, device, weights).eval()
         model.model_label = describe_model(spec)[0]
         return model
     label, source = describe_model(spec)

@@ -75,3 +75,20 @@ def test_a_missing_diffusers_is_a_one_line_error(command, decoder_dir, synth_sto
     assert r.returncode != 0
     assert "Traceback" not in r.stderr
     assert "pip install 'ogmkit[diffusion]'" in r.stderr
+
+
+def test_spec_options_come_from_one_table_in_any_order_and_unknown_ones_are_named(decoder_dir):
+    from lopr_models.checkpoint import describe_model
+    from lopr_models.spec_options import SPEC_OPTIONS
+
+    assert set(SPEC_OPTIONS) == {"ego", "decode", "diffusion"}
+    first = describe_model(f"fixed_frame::diffusion={decoder_dir}&sampler=ddim&steps=5")
+    assert describe_model(f"fixed_frame::sampler=ddim&steps=5&diffusion={decoder_dir}")[0] == first[0]
+    assert first[0] == "fixed_frame+diffusion:ddim-5"
+    assert describe_model("fixed_frame::ego=plan")[0] == "fixed_frame+ego:plan"
+    with pytest.raises(ValueError, match="unknown option in 'blur=3'"):
+        describe_model("fixed_frame::blur=3")
+    with pytest.raises(ValueError, match="more than one option"):
+        describe_model("fixed_frame::ego=cv&decode=full")
+    with pytest.raises(ValueError, match="model option 'ego=sideways': expected ego=cv"):
+        describe_model("fixed_frame::ego=sideways")

@@ -31,7 +31,7 @@ from ..registry import register_model
 from ..ego_frame import STORE_RESOLUTION_M, future_poses, grid_geometry, planar, warp_frames  # noqa: F401  (planar: re-exported)
 from .base import Predictor, conditioning_for
 
-__all__ = ["EgoWarpConfig", "EgoWarp", "EgoCompensated", "parse_ego_option", "planar", "warp_last_frame"]
+__all__ = ["EgoWarpConfig", "EgoWarp", "EgoCompensated", "EGO_OPTIONS", "planar", "warp_last_frame"]
 
 
 @dataclass(frozen=True)
@@ -94,15 +94,6 @@ class EgoWarp(Predictor):
 
 
 EGO_OPTIONS = {"cv": "constant_velocity", "plan": "planned"}
-
-
-def parse_ego_option(options: str) -> str:
-    """``"ego=cv"`` or ``"ego=plan"`` (a model spec's options) -> the motion; one-line errors."""
-    key, sep, value = options.partition("=")
-    if key != "ego" or not sep or value not in EGO_OPTIONS or "&" in value:
-        raise ValueError(f"model option {options!r}: expected ego=cv (constant velocity) or ego=plan "
-                         "(the planned trajectory)")
-    return EGO_OPTIONS[value]
 
 
 class EgoCompensated(Predictor):

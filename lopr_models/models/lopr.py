@@ -460,21 +460,18 @@ CONDITIONED_VARIANTS = {k: {m: bool(v) for m, v in d.items()} for k, d in CONDIT
 def parse_decode_option(options: str) -> dict:
     """``"decode=residual[&threshold=T]"`` or ``"decode=full"`` (a model spec's options) -> the
     ``LOPRConfig`` fields they set; one-line errors."""
-    bad = ValueError(f"model option {options!r}: expected decode=residual[&threshold=T] or decode=full")
-    names = {"decode": "decode", "threshold": "change_threshold"}
-    fields: dict = {}
-    for part in options.split("&"):
-        key, sep, value = part.partition("=")
-        if not sep or key not in names or names[key] in fields:
-            raise bad
-        fields[names[key]] = value
-    if fields.get("decode") not in DECODES:
-        raise bad
-    if "change_threshold" in fields:
+    from ..spec_options import option_fields
+
+    expected = "decode=residual[&threshold=T] or decode=full"
+    raw = option_fields(options, ("decode", "threshold"), expected)
+    if raw.get("decode") not in DECODES:
+        raise ValueError(f"model option {options!r}: expected {expected}")
+    fields: dict = {"decode": raw["decode"]}
+    if "threshold" in raw:
         try:
-            fields["change_threshold"] = float(fields["change_threshold"])
+            fields["change_threshold"] = float(raw["threshold"])
         except ValueError:
-            raise bad from None
+            raise ValueError(f"model option {options!r}: expected {expected} (T a number)") from None
     return fields
 
 

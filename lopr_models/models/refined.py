@@ -43,12 +43,9 @@ class RefinedConfig:
 def parse_refinement(options: str) -> RefinedConfig:
     """``"diffusion=PATH&sampler=ddim&steps=10"`` -> :class:`RefinedConfig` (one-line errors). ``&``
     separates the options because ``lopr eval --models`` separates models with commas."""
-    fields: dict = {}
-    for part in filter(None, options.split("&")):
-        key, sep, value = part.partition("=")
-        if not sep or key not in OPTIONS:
-            raise ValueError(f"model option {part!r}: expected one of {', '.join(k + '=...' for k in OPTIONS)}")
-        fields[key] = value
+    from ..spec_options import option_fields
+
+    fields = option_fields(options, OPTIONS, f"one of {', '.join(k + '=...' for k in OPTIONS)}")
     if "diffusion" not in fields:
         raise ValueError(f"model options {options!r} need diffusion=DECODER_RUN")
     steps = fields.get("steps", "10")
