@@ -468,7 +468,8 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
 
         option = spec_option(str(spec), options)
         settings = option.parse(options)
-        model = option.wrap(load_model(base, device, weights, **overrides), settings, device, weights).eval()
+        load = lambda path: load_checkpoint(resolve_checkpoint(Path(path)), device=device, weights=weights)  # noqa: E731
+        model = option.wrap(load_model(base, device, weights, **overrides), settings, load).eval()
         model.model_label = describe_model(spec)[0]
         return model
     label, source = describe_model(spec)

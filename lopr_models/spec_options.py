@@ -15,32 +15,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
+
+from .spec_fields import option_fields
 
 __all__ = ["SpecOption", "option_fields", "spec_option", "SPEC_OPTIONS"]
-
-
-def option_fields(options: str, keys: Sequence[str], expected: str) -> dict[str, str]:
-    """``"k=v&k2=v2"`` -> ``{"k": "v", "k2": "v2"}``. ``ValueError`` naming ``options`` and what is
-    ``expected`` for a part without ``=``, a key not in ``keys`` or a key given twice."""
-    fields: dict[str, str] = {}
-    for part in options.split("&"):
-        key, sep, value = part.partition("=")
-        if not sep or key not in keys or key in fields:
-            raise ValueError(f"model option {part!r}: expected {expected}")
-        fields[key] = value
-    return fields
 
 
 @dataclass(frozen=True)
 class SpecOption:
     """``parse(options)``: the option's settings (one-line ``ValueError`` when bad); ``label(settings)``:
-    what the model's label gains; ``wrap(model, settings, device, weights)``: the wrapped model."""
+    what the model's label gains; ``wrap(model, settings, load)``: the wrapped model, where
+    ``load(path)`` loads a checkpoint on the caller's device and weights (handed in by
+    :func:`~lopr_models.checkpoint.load_model`, so that this module does not import it)."""
 
     key: str
     parse: Callable[[str], Any]
     label: Callable[[Any], str]
-    wrap: Callable[[Any, Any, Any, str], Any]
+    wrap: Callable[[Any, Any, Callable[[str], Any]], Any]
 
 
 def _ego(options: str) -> str:
@@ -53,7 +45,7 @@ def _ego(options: str) -> str:
     return EGO_OPTIONS[fields["ego"]]
 
 
-def _wrap_ego(model, motion: str, device, weights):
+def _wrap_ego(model, motion: str, load):
     from .models.ego_warp import EgoCompensated, EgoWarpConfig
 
     return EgoCompensated(model, EgoWarpConfig(motion=motion))
@@ -65,7 +57,7 @@ def _decode(options: str) -> dict:
     return parse_decode_option(options)
 
 
-def _wrap_decode(model, fields: dict, device, weights):
+def _wrap_decode(model, fields: dict, load):
     from .models.lopr import LOPR
 
     if not isinstance(model, LOPR):
@@ -96,12 +88,11 @@ def _refined_label(cfg) -> str:
     return refined_label("", cfg)
 
 
-def _wrap_diffusion(model, cfg, device, weights: str):
-    from .checkpoint import load_checkpoint, resolve_checkpoint
+def _wrap_diffusion(model, cfg, load):
     from .extras import diffusion_decoder_module
     from .models.refined import DiffusionRefined
 
-    decoder = load_checkpoint(resolve_checkpoint(Path(cfg.decoder)), device=device, weights=weights)
+    decoder = load(cfg.decoder)
     if not isinstance(decoder, diffusion_decoder_module().DiffusionDecoder):
         raise ValueError(f"{cfg.decoder} holds a {type(decoder).__name__}, not a diffusion decoder")
     return DiffusionRefined(model, decoder, cfg)

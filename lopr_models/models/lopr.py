@@ -460,7 +460,7 @@ CONDITIONED_VARIANTS = {k: {m: bool(v) for m, v in d.items()} for k, d in CONDIT
 def parse_decode_option(options: str) -> dict:
     """``"decode=residual[&threshold=T]"`` or ``"decode=full"`` (a model spec's options) -> the
     ``LOPRConfig`` fields they set; one-line errors."""
-    from ..spec_options import option_fields
+    from ..spec_fields import option_fields
 
     expected = "decode=residual[&threshold=T] or decode=full"
     raw = option_fields(options, ("decode", "threshold"), expected)

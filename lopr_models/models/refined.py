@@ -43,7 +43,7 @@ class RefinedConfig:
 def parse_refinement(options: str) -> RefinedConfig:
     """``"diffusion=PATH&sampler=ddim&steps=10"`` -> :class:`RefinedConfig` (one-line errors). ``&``
     separates the options because ``lopr eval --models`` separates models with commas."""
-    from ..spec_options import option_fields
+    from ..spec_fields import option_fields
 
     fields = option_fields(options, OPTIONS, f"one of {', '.join(k + '=...' for k in OPTIONS)}")
     if "diffusion" not in fields:
