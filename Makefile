@@ -26,7 +26,8 @@ install: $(STAMP)
 # ogmkit makes the data (no torch needed); lopr_models evaluates a forecaster on it.
 demo: install
 	$(BIN)/python -m ogmkit.demo --out $(DEMO_DIR)
-	$(BIN)/lopr eval --data $(DEMO_DIR)/data.zarr --split all --models fixed_frame --horizons 15,30 \
+	$(BIN)/lopr eval --data $(DEMO_DIR)/data.zarr --split all --horizons 15,30 \
+		--models "fixed_frame,ego_warp_cv,ego_warp_plan,ego_warp_cv::fill=fixed_frame" \
 		--samples 1 --max-sequences 40 --gifs 2 --out $(DEMO_DIR)/results
 	$(BIN)/ogmkit replay $(DEMO_DIR)/nuscenes --scene synth-0000 --model ego_warp_cv --max-sweeps 200 \
 		--out $(DEMO_DIR)/live.mp4
