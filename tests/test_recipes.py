@@ -192,7 +192,7 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                   for p in RECIPES if p.stem not in ("lopr_vs_fixed_frame", "conditioning_ablation",
                                                                      "ego_warp_baselines", "table2",
                                                                      "diffusion_decoder", "lopr_ego_frame",
-                                                                     "lopr_residual")])
+                                                                     "lopr_residual", "lopr_residual_gate")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -295,3 +295,24 @@ def test_a_failed_stage_is_said_at_once_and_no_stage_starts_after_it(tmp_path):
     assert said.index(failure) < said.index(next(m for m in said if m.startswith("slow: done")))
     assert not any(m.startswith("later") for m in said)
     assert json.loads((tmp_path / "out" / "slow" / "stage.json").read_text())["output"]["waited"] is True
+
+
+def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synth_store, tmp_path):
+    """The issue-22 third probe at its tiny size: an (untrained) ego-frame LOPR stands in for
+    lopr_ego_frame's, decoded as a change with each threshold, paired with the warp."""
+    import torch
+    from lopr_models import create_model, save_checkpoint
+
+    torch.manual_seed(0)
+    ck = {frame: save_checkpoint(create_model("lopr_tiny", ego_frame=frame), tmp_path / frame)
+          for frame in ("none", "constant_velocity", "planned")}
+    out = tmp_path / "gate"
+    run_recipe(REPO / "recipes" / "lopr_residual_gate.json", out, size="tiny",
+               stores={"table2.store": synth_store, "table2.lopr": ck["none"], "lopr_residual.heldout_store": synth_store,
+                       "lopr_ego_frame.lopr_ego_cv": ck["constant_velocity"],
+                       "lopr_ego_frame.lopr_ego_plan": ck["planned"]}, jobs=0, say=lambda m: None)
+    paired = {(p["a"], p["b"]) for s in ("eval_gate_low", "eval_gate_high", "eval_gate_chosen", "eval_gate_heldout")
+              for p in json.loads((out / s / "paired.json").read_text())}
+    assert paired == {(f"res_t{t}", "ego_warp_cv") for t in ("0", "0.1", "0.2", "0.4")} | {
+        ("plan_res_t0.4", "ego_warp_plan"), ("res_t0.4_fill", "ego_warp_cv_fill")}
+    assert "Paired differences" in (out / "results.md").read_text()
