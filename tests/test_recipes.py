@@ -311,7 +311,8 @@ def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synt
                stores={"table2.store": synth_store, "table2.lopr": ck["none"], "lopr_residual.heldout_store": synth_store,
                        "lopr_ego_frame.lopr_ego_cv": ck["constant_velocity"],
                        "lopr_ego_frame.lopr_ego_plan": ck["planned"]}, jobs=0, say=lambda m: None)
-    paired = {(p["a"], p["b"]) for s in ("eval_gate_low", "eval_gate_high", "eval_gate_chosen", "eval_gate_heldout")
+    paired = {(p["a"], p["b"]) for s in ("eval_gate_low", "eval_gate_high", "eval_gate_chosen", "eval_gate_heldout",
+                                         "eval_gate_fill_heldout")
               for p in json.loads((out / s / "paired.json").read_text())}
     assert paired == {(f"res_t{t}", "ego_warp_cv") for t in ("0", "0.1", "0.2", "0.4")} | {
         ("plan_res_t0.4", "ego_warp_plan"), ("res_t0.4_fill", "ego_warp_cv_fill")}
