@@ -307,6 +307,8 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         H, W = GridSpec.from_attr(open_store(store).attrs["grid"]).shape
         speed_input = torch.full((1, observed, H, W), 0.5)
     if not evaluated:                 # every horizon skipped: no table of n/a with exit 0
+        if tracker is not None:
+            tracker.finish()
         notes = sorted({m.note for r in results for m in r.horizons.values() if m.note})
         raise NoWindowsError(f"nothing to evaluate: {'; '.join(notes)}")
     # Reconstruction IS of each model's latent space: the VAE-GAN itself, or the one a LOPR model decodes with.
