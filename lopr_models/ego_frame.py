@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "MOTIONS", "STORE_RESOLUTION_M",
-           "grid_geometry"]
+           "grid_geometry", "OnStoreGrid"]
 
 MOTIONS = ("constant_velocity", "planned")
 #: the cell size of the stores ``ogmkit build`` writes by default (ogmkit.grid.GridSpec)
@@ -45,6 +45,17 @@ def grid_geometry(grid) -> tuple[float, tuple[float, float]]:
     if not res > 0:
         raise ValueError(f"a grid's cell size must be positive, got {grid.resolution_m}")
     return res, tuple(float(v) for v in grid.ego_offset_m)
+
+
+class OnStoreGrid:
+    """Mixin of the predictors whose config has ``resolution_m`` and ``ego_offset_m``: they take a
+    store's grid geometry (:func:`lopr_models.models.base.use_grid`)."""
+
+    def adopt_grid(self, grid) -> None:
+        import dataclasses
+
+        res, offset = grid_geometry(grid)
+        self.config = dataclasses.replace(self.config, resolution_m=res, ego_offset_m=offset)
 
 
 def warp_frames(frames: Tensor, source_from_target: Tensor, res: float, offset: tuple = (0.0, 0.0),

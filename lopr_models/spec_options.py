@@ -35,13 +35,15 @@ class SpecOption:
     wrap: Callable[[Any, Any, Callable[[str], Any]], Any]
 
 
+_EGO_EXPECTED = "ego=cv (constant velocity) or ego=plan (the planned trajectory)"
+
+
 def _ego(options: str) -> str:
     from .models.ego_warp import EGO_OPTIONS
 
-    fields = option_fields(options, ("ego",), "ego=cv (constant velocity) or ego=plan (the planned trajectory)")
+    fields = option_fields(options, ("ego",), _EGO_EXPECTED)
     if fields["ego"] not in EGO_OPTIONS:
-        raise ValueError(f"model option {options!r}: expected ego=cv (constant velocity) or ego=plan "
-                         "(the planned trajectory)")
+        raise ValueError(f"model option {options!r}: expected {_EGO_EXPECTED}")
     return EGO_OPTIONS[fields["ego"]]
 
 

@@ -16,12 +16,12 @@ planned, that moved the ego-frame forecast), never the forecast's values. Spec: 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ..ego_frame import STORE_RESOLUTION_M, future_poses, grid_geometry, warp_frames
+from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, future_poses, warp_frames
 from .base import Predictor, conditioning_for
 
 __all__ = ["EgoFillConfig", "EgoFilled", "ego_motion_of", "split_fill_spec", "FILL_OPTION"]
@@ -62,17 +62,13 @@ def ego_motion_of(model: Predictor) -> str:
                      f"ego_warp_cv / ego_warp_plan, MODEL::ego=...); {type(model).__name__} forecasts in its own frames")
 
 
-class EgoFilled(Predictor):
+class EgoFilled(OnStoreGrid, Predictor):
     """``seen`` (an ego-frame forecaster) where the last observed grid saw the cell, ``fill`` elsewhere
     (module docstring). Both draw ``num_samples`` samples; sample ``k`` is made of both samples ``k``."""
 
     def __init__(self, seen: Predictor, fill: Predictor, config: EgoFillConfig):
         super().__init__(config)
         self.seen, self.fill = seen, fill
-
-    def adopt_grid(self, grid) -> None:
-        res, offset = grid_geometry(grid)
-        self.config = replace(self.config, resolution_m=res, ego_offset_m=offset)
 
     @property
     def is_stochastic(self) -> bool:

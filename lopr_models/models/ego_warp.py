@@ -21,14 +21,13 @@ store's (``ogmkit.grid.GridSpec``; the defaults are the build's).
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from ..registry import register_model
-from ..ego_frame import STORE_RESOLUTION_M, future_poses, grid_geometry, planar, warp_frames  # noqa: F401  (planar: re-exported)
+from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, future_poses, planar, warp_frames  # noqa: F401  (planar: re-exported)
 from .base import Predictor, conditioning_for
 
 __all__ = ["EgoWarpConfig", "EgoWarp", "EgoCompensated", "EGO_OPTIONS", "planar", "warp_last_frame"]
@@ -42,11 +41,6 @@ class EgoWarpConfig:
     resolution_m: float = STORE_RESOLUTION_M
     ego_offset_m: tuple = (0.0, 0.0)     #: the ego origin relative to the grid centre (x, y), metres
     unknown: float = 0.5                 #: the value of cells that enter the grid
-
-    def on_grid(self, grid) -> "EgoWarpConfig":
-        """This config with the cell size and ego offset of ``grid`` (a store's GridSpec)."""
-        res, offset = grid_geometry(grid)
-        return dataclasses.replace(self, resolution_m=res, ego_offset_m=offset)
 
     def __post_init__(self):
         if self.motion not in ("constant_velocity", "planned"):
@@ -67,14 +61,10 @@ def warp_last_frame(last: Tensor, last_from_future: Tensor, res: float, offset: 
 
 @register_model("ego_warp_cv", config=EgoWarpConfig)
 @register_model("ego_warp_plan", config=EgoWarpConfig, motion="planned")
-class EgoWarp(Predictor):
+class EgoWarp(OnStoreGrid, Predictor):
     """The last observed frame moved with the ego (module docstring). No parameters."""
 
     conditioning_keys = ("pose",)
-
-    def adopt_grid(self, grid) -> None:
-        """Warp on the store's grid (:func:`~lopr_models.models.base.use_grid`)."""
-        self.config = self.config.on_grid(grid)
 
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:
@@ -96,7 +86,7 @@ class EgoWarp(Predictor):
 EGO_OPTIONS = {"cv": "constant_velocity", "plan": "planned"}
 
 
-class EgoCompensated(Predictor):
+class EgoCompensated(OnStoreGrid, Predictor):
     """Any predictor run in the last observed ego frame: the observed frames are moved into it
     (:func:`~lopr_models.ego_frame.to_last_observed`, with the window's observed poses), ``inner``
     forecasts there, and each forecast frame is moved to its future ego frame by constant velocity or
@@ -110,9 +100,6 @@ class EgoCompensated(Predictor):
     def __init__(self, inner: Predictor, config: EgoWarpConfig):
         super().__init__(config)
         self.inner = inner
-
-    def adopt_grid(self, grid) -> None:
-        self.config = self.config.on_grid(grid)
 
     @property
     def is_stochastic(self) -> bool:
