@@ -420,7 +420,7 @@ def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
     if filled:                                   # "SEEN::fill=FILL": the cells entering the grid from FILL
         (seen, s_src), (fill, f_src) = describe_model(filled[0]), describe_model(filled[1])
         return f"{seen}+fill:{fill}", f"{s_src}::fill={f_src}"
-    base, sep, options = str(spec).partition("::")
+    base, sep, options = str(spec).rpartition("::")
     if sep:                                      # "BASE::OPTIONS" (lopr_models.spec_options)
         from .spec_options import spec_option
 
@@ -448,7 +448,9 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
     forecast refined by a trained diffusion decoder (:mod:`lopr_models.models.refined`); or with
     ``::ego=cv|plan``: the model run in the last observed ego frame, its forecast moved to the future
     ego frames (:class:`lopr_models.models.ego_warp.EgoCompensated`); or, for a LOPR, with
-    ``::decode=residual[&threshold=T]|full`` (``LOPRConfig.decode``). ``SEEN::fill=FILL`` (the last
+    ``::decode=residual[&threshold=T]|full`` (``LOPRConfig.decode``) and ``::temperature=TAU``
+    (``LOPRConfig.sample_temperature``). Options chain, the last one outermost
+    (``RUN::decode=residual::temperature=2``). ``SEEN::fill=FILL`` (the last
     option) fills the cells an ego-frame forecast has not seen from a second model
     (:class:`lopr_models.models.ego_fill.EgoFilled`).
     Returns the model in eval mode with ``model.model_label`` set (see :func:`describe_model`)."""
@@ -462,7 +464,7 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
         model = EgoFilled(seen, fill, EgoFillConfig(motion=ego_motion_of(seen))).eval()
         model.model_label = describe_model(spec)[0]
         return model
-    base, sep, options = str(spec).partition("::")
+    base, sep, options = str(spec).rpartition("::")
     if sep:                                      # "BASE::OPTIONS" (lopr_models.spec_options)
         from .spec_options import spec_option
 

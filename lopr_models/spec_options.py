@@ -2,12 +2,14 @@
 
     runs/simvp::ego=plan                                   the model run in the last observed ego frame
     runs/lopr_ego::decode=residual&threshold=0.05          a LOPR's forecast decoded as a change
+    runs/lopr::temperature=2                               a LOPR sampling its prior at twice the spread
     runs/lopr::diffusion=runs/dd&sampler=ddim&steps=10     refined by a diffusion decoder
     SEEN::fill=FILL                                        two specs (the outermost option; models.ego_fill)
 
 A handler (:class:`SpecOption`) names its option's keys, checks the options and makes the label
 suffix without building anything (``lopr eval`` refuses a bad spec before it reads any data), and
-wraps the loaded base model. :func:`lopr_models.checkpoint.describe_model` and
+wraps the loaded base model. Options chain, the last one outermost
+(``RUN::decode=residual&threshold=0.4::temperature=2``). :func:`lopr_models.checkpoint.describe_model` and
 :func:`~lopr_models.checkpoint.load_model` go through the table; a new option is a new row.
 ``&`` separates an option's fields because ``lopr eval --models`` separates models with commas.
 """
@@ -73,6 +75,27 @@ def _decode_label(fields: dict) -> str:
     return f"+decode:{fields['decode']}" + (f"@{threshold:g}" if threshold else "")
 
 
+def _temperature(options: str) -> float:
+    expected = "temperature=TAU (a number in (0, 100])"
+    raw = option_fields(options, ("temperature",), expected)["temperature"]
+    try:
+        tau = float(raw)
+    except ValueError:
+        raise ValueError(f"model option {options!r}: expected {expected}") from None
+    if not 0 < tau <= 100:
+        raise ValueError(f"model option {options!r}: expected {expected}")
+    return tau
+
+
+def _wrap_temperature(model, tau: float, load):
+    from .models.lopr import LOPR
+
+    if not isinstance(model, LOPR) or not model.is_stochastic:
+        raise ValueError(f"model option temperature= applies to a stochastic LOPR, {getattr(model, 'model_label', '')} "
+                         f"is a {'deterministic ' if isinstance(model, LOPR) else ''}{type(model).__name__}")
+    return model.with_temperature(tau)
+
+
 def _diffusion(options: str):
     from .extras import diffusion_decoder_module
     from .models.refined import parse_refinement
@@ -103,6 +126,7 @@ def _wrap_diffusion(model, cfg, load):
 SPEC_OPTIONS: dict[str, SpecOption] = {o.key: o for o in (
     SpecOption("ego", _ego, lambda motion: "+ego:" + ("cv" if motion == "constant_velocity" else "plan"), _wrap_ego),
     SpecOption("decode", _decode, _decode_label, _wrap_decode),
+    SpecOption("temperature", _temperature, lambda tau: f"+temp:{tau:g}", _wrap_temperature),
     SpecOption("diffusion", _diffusion, lambda cfg: _refined_label(cfg), _wrap_diffusion),
 )}
 

@@ -96,6 +96,42 @@ def test_the_decode_spec_option_loads_a_lopr_decoding_the_change(tmp_path):
         CK.load_model("fixed_frame::decode=residual")
 
 
+def test_the_temperature_option_spreads_the_prior_samples_and_chains_after_the_decode_option(tmp_path):
+    from lopr_models import checkpoint as CK
+
+    model = make_model("lopr")
+    with torch.no_grad():                   # a decoder that reads s_t, so that the samples differ
+        model.s_proj.weight.normal_(0, 0.5)
+    CK.save_checkpoint(model, tmp_path / "ck")
+    z = torch.randn(2, 5, *model.config.latent_shape)
+    cond = {"location": torch.eye(12)[[0, 3]]}
+
+    def spread(m) -> float:
+        with torch.no_grad():
+            return float(m.predict_latents(z, 4, 6, cond, generator=gen(3)).std(1).mean())
+
+    base = CK.load_model(tmp_path / "ck")
+    same = CK.load_model(f"{tmp_path / 'ck'}::temperature=1")
+    torch.testing.assert_close(base.predict_latents(z, 4, 6, cond, generator=gen(3)),
+                               same.predict_latents(z, 4, 6, cond, generator=gen(3)), atol=0, rtol=0)
+    hot = CK.load_model(f"{tmp_path / 'ck'}::temperature=3")
+    assert hot.model_label.endswith("+temp:3") and spread(hot) > 1.3 * spread(base) > 0
+    hot.train()                             # training samples the prior as it is
+    assert hot.training and abs(spread(hot) - spread(base.train())) < 1e-6
+    chained = f"{tmp_path / 'ck'}::decode=full::temperature=2"
+    loaded = CK.load_model(chained)
+    assert loaded.config.sample_temperature == 2 and loaded.config.decode == "full"
+    assert CK.describe_model(chained)[0] == loaded.model_label and "+temp:2" in loaded.model_label
+    for bad in ("temperature=hot", "temperature=0", "temperature=2&x=1"):
+        with pytest.raises(ValueError, match="expected temperature=TAU"):
+            CK.load_model(f"{tmp_path / 'ck'}::{bad}")
+    CK.save_checkpoint(make_model("lopr_deterministic"), tmp_path / "det")
+    with pytest.raises(ValueError, match="applies to a stochastic LOPR"):
+        CK.load_model(f"{tmp_path / 'det'}::temperature=2")
+    with pytest.raises(ValueError, match="sample_temperature must be in"):
+        make_model("lopr", sample_temperature=-1.0)
+
+
 def test_fill_takes_the_cells_entering_the_grid_from_the_second_model_and_the_rest_from_the_first():
     from lopr_models import checkpoint as CK
 

@@ -192,7 +192,8 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                   for p in RECIPES if p.stem not in ("lopr_vs_fixed_frame", "conditioning_ablation",
                                                                      "ego_warp_baselines", "table2",
                                                                      "diffusion_decoder", "lopr_ego_frame",
-                                                                     "lopr_residual", "lopr_residual_gate")])
+                                                                     "lopr_residual", "lopr_residual_gate", "lopr_sample_spread",
+                                                                     "lopr_ego_modalities")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -317,3 +318,45 @@ def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synt
     assert paired == {(f"res_t{t}", "ego_warp_cv") for t in ("0", "0.1", "0.2", "0.4")} | {
         ("plan_res_t0.4", "ego_warp_plan"), ("res_t0.4_fill", "ego_warp_cv_fill")}
     assert "Paired differences" in (out / "results.md").read_text()
+
+
+def test_the_sample_spread_recipe_tiny_pairs_each_temperature_with_the_deterministic_lopr(synth_store, tmp_path):
+    """Issue 22 at its tiny size: (untrained) stochastic and deterministic ego-frame LOPRs stand in
+    for lopr_ego_frame's and lopr_residual's; each prior temperature is paired with the deterministic row."""
+    import torch
+    from lopr_models import create_model, save_checkpoint
+
+    torch.manual_seed(0)
+    ck = {det: save_checkpoint(create_model("lopr_tiny", ego_frame="constant_velocity", stochastic=not det),
+                               tmp_path / f"det{det}") for det in (False, True)}
+    out = tmp_path / "spread"
+    run_recipe(REPO / "recipes" / "lopr_sample_spread.json", out, size="tiny",
+               stores={"table2.store": synth_store, "lopr_residual.heldout_store": synth_store,
+                       "lopr_ego_frame.lopr_ego_cv": ck[False], "lopr_residual.lopr_det_ego_cv": ck[True]},
+               jobs=0, say=lambda m: None)
+    paired = {(p["a"], p["b"]) for s in ("eval_spread_low", "eval_spread_high")
+              for p in json.loads((out / s / "paired.json").read_text())}
+    assert paired == {("tau1", "det"), ("tau1.5", "det"), ("tau1.5", "tau1"), ("tau2", "det"), ("tau3", "det")}
+    labels = {r["name"] for r in json.loads((out / "eval_spread_high" / "results.json").read_text())["results"]}
+    assert labels == {"det", "tau2", "tau3"}
+
+
+def test_the_modalities_recipe_tiny_trains_an_ego_frame_lopr_on_every_modality(synth_store, vaegan_ckpt, tmp_path):
+    """Issue 22's all-modality row at its tiny size: the test store (cameras and maps) stands in for
+    the camera stores, an untrained planned ego-frame LOPR for lopr_ego_frame's."""
+    import torch
+    from lopr_models import create_model, load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    plan = save_checkpoint(create_model("lopr_tiny", ego_frame="planned"), tmp_path / "plan")
+    out = tmp_path / "modalities"
+    run_recipe(REPO / "recipes" / "lopr_ego_modalities.json", out, size="tiny",
+               stores={"table2.store": synth_store, "table2.vaegan": vaegan_ckpt, "camera_store": synth_store,
+                       "heldout_camera_store": synth_store, "lopr_ego_frame.lopr_ego_plan": plan},
+               jobs=0, say=lambda m: None)
+    model = load_checkpoint(json.loads((out / "lopr_ego_all" / "stage.json").read_text())["output"])
+    assert model.config.ego_frame == "planned" and set(model.config.conditioning.modalities) == {
+        "map", "trajectory", "cameras"}
+    paired = {(p["a"], p["b"]) for s in ("eval_modalities", "eval_modalities_heldout")
+              for p in json.loads((out / s / "paired.json").read_text())}
+    assert paired == {("all", "plan"), ("all", "ego_warp_plan"), ("plan", "ego_warp_plan")}

@@ -81,7 +81,7 @@ def test_spec_options_come_from_one_table_in_any_order_and_unknown_ones_are_name
     from lopr_models.checkpoint import describe_model
     from lopr_models.spec_options import SPEC_OPTIONS
 
-    assert set(SPEC_OPTIONS) == {"ego", "decode", "diffusion"}
+    assert set(SPEC_OPTIONS) == {"ego", "decode", "temperature", "diffusion"}
     first = describe_model(f"fixed_frame::diffusion={decoder_dir}&sampler=ddim&steps=5")
     assert describe_model(f"fixed_frame::sampler=ddim&steps=5&diffusion={decoder_dir}")[0] == first[0]
     assert first[0] == "fixed_frame+diffusion:ddim-5"

@@ -212,3 +212,20 @@ def test_agents_beyond_the_grid_show_in_the_front_camera_before_they_enter_it():
     # nearer traffic or scenery
     visible = [f for f in found if f[-1] >= 10]
     assert len(visible) >= len(found) / 2, found
+
+
+def test_cameras_leave_the_lidar_sweeps_as_they_are(tmp_path):
+    """A world generated with cameras has the same sweeps as without: the cameras are rendered after
+    the sweeps and draw no random numbers, so a store rebuilt with cameras has the same L-OGMs (the
+    issue-22 all-modality recipe trains on Table 2's scenes rebuilt this way)."""
+    from ogmkit.synth.write_nuscenes import SynthConfig, generate
+
+    roots = {}
+    for cams in (False, True):
+        roots[cams] = tmp_path / f"cams{cams}"
+        generate(roots[cams], SynthConfig(n_scenes=1, seconds=0.5, seed=3, cameras=cams, camera_width=64, world_size_m=300.0,
+                                          camera_height=36))
+    sweeps = {c: sorted(roots[c].glob("*/LIDAR_TOP/*.bin")) for c in roots}
+    assert len(sweeps[True]) == 10 and [p.name for p in sweeps[True]] == [p.name for p in sweeps[False]]
+    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(sweeps[False], sweeps[True]))
+    assert list(roots[True].glob("samples/CAM_FRONT/*.jpg")) and not list(roots[False].glob("samples/CAM_*"))

@@ -143,6 +143,10 @@ class LOPRConfig:
     #: with ``decode="residual"``: decoded changes smaller than this (in probability) are dropped, since
     #: the VAE-GAN's reconstruction noise makes small changes everywhere; 0 keeps every change.
     change_threshold: float = 0.0
+    #: at prediction time the prior's standard deviation is multiplied by this before ``s_t`` is
+    #: sampled (training is unaffected); above 1 the K samples spread further, which a best-of-K
+    #: score can reward. Spec ``RUN::temperature=TAU``.
+    sample_temperature: float = 1.0
     #: map / planned trajectory / camera conditioning (:mod:`lopr_models.models.conditioning`);
     #: None: off. A dict is converted; its missing ``d_model``, ``observed``, ``future`` and
     #: ``ogm_embed_dim`` are taken from this config (``token_dim`` for the last).
@@ -179,6 +183,8 @@ class LOPRConfig:
             raise ValueError(f"decode must be one of {', '.join(DECODES)}, got {self.decode!r}")
         if not 0 <= self.change_threshold < 1:
             raise ValueError(f"change_threshold must be in [0, 1), got {self.change_threshold!r}")
+        if not 0 < self.sample_temperature <= 100:
+            raise ValueError(f"sample_temperature must be in (0, 100], got {self.sample_temperature!r}")
         if self.decode == "residual" and self.ego_frame == "none":
             raise ValueError("decode='residual' adds the decoded change to the last observed frame, which only "
                              "stands still in the last observed ego frame: set ego_frame too")
@@ -845,6 +851,7 @@ class LOPR(Predictor):
         ``0 .. F0-1`` of a window). Returns the predicted tokens, one ``(N, k, D)`` per step."""
         cfg = self.config
         n, f0 = tok.shape[:2]
+        temperature = 1.0 if self.training else cfg.sample_temperature
         frames = list(tok.unbind(1))
         s_list: list[Tensor] = []           # s_1, s_2, ... as (N, k, s_dim)
         if cfg.stochastic and f0 > 1:       # posterior on the context frames (they are known)
@@ -866,7 +873,7 @@ class LOPR(Predictor):
                 extra = None
                 if cfg.stochastic:
                     pm, ps = self._gaussian(self.prior_head, p_last)
-                    s_t = self._sample(pm, ps, generator)
+                    s_t = self._sample(pm, ps * temperature, generator)
                     s_list.append(s_t)
                     extra = self.s_proj(s_t)[:, None]
                 first = cond if (f0 == 1 and i == 0) else None   # the cond tokens are cached otherwise
@@ -886,7 +893,7 @@ class LOPR(Predictor):
                 if cfg.stochastic:
                     p_last = self._run(self.prior_embed, self.prior, ctx, 0, cond, None)[:, -1]
                     pm, ps = self._gaussian(self.prior_head, p_last)
-                    s_list.append(self._sample(pm, ps, generator))
+                    s_list.append(self._sample(pm, ps * temperature, generator))
                     extra = self.s_proj(torch.stack(s_list[:t], 1))
                 y = self._run(self.decoder_embed, self.decoder, ctx, 0, cond, None, extra)[:, -1]
                 delta = self.out_head(y)
@@ -993,6 +1000,13 @@ class LOPR(Predictor):
         if k_run != num_samples:
             out = out.expand(b, num_samples, *out.shape[2:]).clone()
         return out.to(dev)
+
+    def with_temperature(self, temperature: float) -> "LOPR":
+        """This model (same weights) sampling the prior at ``temperature`` (``LOPRConfig.sample_temperature``)."""
+        from dataclasses import replace
+
+        self.config = replace(self.config, sample_temperature=temperature)
+        return self
 
     def with_decode(self, decode: str, change_threshold: float = 0.0) -> "LOPR":
         """This model (same weights) decoding its forecasts by ``decode`` (see ``LOPRConfig.decode``)."""
