@@ -308,8 +308,8 @@ def _preload_for_fork() -> None:
     collections neither touch nor copy their pages. The caller unfreezes once the workers exist.
     Zarr is only imported here; its IO thread starts with the first store access, after the fork."""
     load_kernels()
-    from .store import _zarr
-    _zarr()
+    from .store import load_codecs
+    load_codecs()
     gc.freeze()
 
 

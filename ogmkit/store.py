@@ -47,6 +47,12 @@ def _zarr():
     return zarr
 
 
+def load_codecs() -> None:
+    """Import Zarr and register the store's codecs (the camera images') now, instead of at the first
+    store access: a build loads them once before forking its workers, which then inherit them."""
+    _zarr()
+
+
 class StoreLocked(DirLocked):
     pass
 
@@ -424,7 +430,7 @@ class SceneReader:
 __all__ = ["StoreLock", "StoreLocked", "create_or_open", "complete_scenes", "clean_partials", "write_scene",
            "write_scene_arrays", "consolidate", "open_store", "list_scenes", "read_scene_metadata", "scene_faults",
            "check_scene", "checked_group", "validate_store", "store_info", "SceneReader", "StoreReadError",
-           "SchemaError", "CAMERA_SIZE", "encode_ogm"]
+           "SchemaError", "CAMERA_SIZE", "encode_ogm", "load_codecs"]
 
 
 def write_scene(*args, **kwargs):
