@@ -2,7 +2,8 @@
 
     python benchmarks/predict.py [--json] [--threads 2] [--vaegan paper|tiny|CKPT] [--runs 5]
                                  [--device auto|cpu|cuda] [--max-seconds 60]
-                                 [--conditioning none|map_traj|all]
+                                 [--conditioning none|map_traj|all] [--ego-frame constant_velocity|planned]
+                                 [--decode residual [--threshold T]] [--temperature TAU] [--fill]
 
 What is timed (``time.perf_counter``, CUDA synchronised, inside ``torch.inference_mode``): one call
 ``model.predict(observed, horizon=15, num_samples=K, conditioning={"location": one-hot},
@@ -86,7 +87,7 @@ CONDITIONING = {
 
 
 def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "none", size: str = "paper",
-          ego_frame: str = "none", decode: str = "full"):
+          ego_frame: str = "none", decode: str = "full", change_threshold: float = 0.0, temperature: float = 1.0):
     from lopr_models import create_model
     from lopr_models.models.lopr import TINY_FIELDS, LOPRConfig
 
@@ -94,7 +95,9 @@ def build(stochastic: bool, vae_cfg, vae_model, device, conditioning: str = "non
     name = "lopr" if stochastic else "lopr_deterministic"
     fields = {k: v for k, v in TINY_FIELDS.items() if k != "vaegan"} if size == "tiny" else {}
     model = create_model(name, config=LOPRConfig(stochastic=stochastic, vaegan=vae_cfg, ego_frame=ego_frame,
-                                                   decode=decode, conditioning=CONDITIONING[conditioning], **fields))
+                                                   decode=decode, change_threshold=change_threshold,
+                                                   sample_temperature=temperature if stochastic else 1.0,
+                                                   conditioning=CONDITIONING[conditioning], **fields))
     with torch.no_grad():                      # a moving roll-out (the head is zero-initialised)
         model.out_head.weight.normal_(0, 0.02)
     if vae_model is not None:
@@ -182,8 +185,10 @@ def count_gflop(fn) -> float:
 
 
 def bench_device(device: torch.device, args, vae_cfg, vae_model, say) -> dict:
-    stoch = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame, args.decode)
-    det = build(False, vae_cfg, vae_model, device, args.conditioning, args.lopr, args.ego_frame, args.decode)
+    variant = dict(ego_frame=args.ego_frame, decode=args.decode, change_threshold=args.threshold,
+                   temperature=args.temperature)
+    stoch = build(True, vae_cfg, vae_model, device, args.conditioning, args.lopr, **variant)
+    det = build(False, vae_cfg, vae_model, device, args.conditioning, args.lopr, **variant)
     g = torch.Generator(device=device)
     obs = torch.rand(1, 5, 128, 128, generator=torch.Generator().manual_seed(0)).to(device)
     cond = conditioning_inputs(args.conditioning, device, args.ego_frame)
@@ -285,11 +290,17 @@ def main(argv=None) -> dict:
                     help="LOPRConfig.ego_frame: forecast in the last observed ego frame (issue 22)")
     ap.add_argument("--decode", default="full", choices=("full", "residual"),
                     help="LOPRConfig.decode: residual adds the decoded change to the last observed frame (needs --ego-frame)")
+    ap.add_argument("--threshold", type=float, default=0.0,
+                    help="LOPRConfig.change_threshold: with --decode residual, changes under it are dropped")
+    ap.add_argument("--temperature", type=float, default=1.0,
+                    help="LOPRConfig.sample_temperature of the stochastic model (the prior's spread at prediction time)")
     ap.add_argument("--fill", action="store_true",
                     help="also time the ego-frame LOPR with the entering cells filled by an own-frame LOPR (needs --ego-frame)")
     args = ap.parse_args(argv)
     if (args.decode != "full" or args.fill) and args.ego_frame == "none":
         ap.error("--decode residual and --fill complete a forecast made in the last observed ego frame: give --ego-frame")
+    if args.threshold and args.decode != "residual":
+        ap.error("--threshold drops small decoded changes: give --decode residual")
     say = reporter(args.json)
     torch.set_num_threads(args.threads)
     vae_cfg, vae_model = vaegan_config(args.vaegan)
@@ -320,7 +331,7 @@ def main(argv=None) -> dict:
         goals["cuda_stochastic_ge_100hz"] = results["cuda"]["stochastic_hz"] >= 100
     out = {"device": primary["device"], **{k: primary[k] for k in keys},
            "vaegan": args.vaegan, "conditioning": args.conditioning, "ego_frame": args.ego_frame, "decode": args.decode,
-           "fill": args.fill, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
+           "threshold": args.threshold, "temperature": args.temperature, "fill": args.fill, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
            "parameters": primary["parameters"], "goals": goals, "results": results,
            "timed": "model.predict(observed (1, 5, 128, 128), horizon=15, num_samples=K) inside inference_mode: "
                     "VAE-GAN encode of 5 frames + latent roll-out + VAE-GAN decode of 15 * K frames; "

@@ -193,7 +193,7 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                                                      "ego_warp_baselines", "table2",
                                                                      "diffusion_decoder", "lopr_ego_frame",
                                                                      "lopr_residual", "lopr_residual_gate", "lopr_sample_spread",
-                                                                     "lopr_ego_modalities")])
+                                                                     "lopr_ego_modalities", "lopr_motion")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -334,9 +334,10 @@ def test_the_sample_spread_recipe_tiny_pairs_each_temperature_with_the_determini
                stores={"table2.store": synth_store, "lopr_residual.heldout_store": synth_store,
                        "lopr_ego_frame.lopr_ego_cv": ck[False], "lopr_residual.lopr_det_ego_cv": ck[True]},
                jobs=0, say=lambda m: None)
-    paired = {(p["a"], p["b"]) for s in ("eval_spread_low", "eval_spread_high")
+    paired = {(p["a"], p["b"]) for s in ("eval_spread_low", "eval_spread_high", "eval_spread_chosen", "eval_spread_heldout")
               for p in json.loads((out / s / "paired.json").read_text())}
-    assert paired == {("tau1", "det"), ("tau1.5", "det"), ("tau1.5", "tau1"), ("tau2", "det"), ("tau3", "det")}
+    assert paired == {("tau1", "det"), ("tau1.5", "det"), ("tau1.5", "tau1"), ("tau2", "det"), ("tau3", "det"),
+                      ("tau3", "ego_warp_cv"), ("tau3", "tau1"), ("det", "ego_warp_cv")}
     labels = {r["name"] for r in json.loads((out / "eval_spread_high" / "results.json").read_text())["results"]}
     assert labels == {"det", "tau2", "tau3"}
 
@@ -360,3 +361,50 @@ def test_the_modalities_recipe_tiny_trains_an_ego_frame_lopr_on_every_modality(s
     paired = {(p["a"], p["b"]) for s in ("eval_modalities", "eval_modalities_heldout")
               for p in json.loads((out / s / "paired.json").read_text())}
     assert paired == {("all", "plan"), ("all", "ego_warp_plan"), ("plan", "ego_warp_plan")}
+
+
+def test_the_motion_recipe_builds_every_model_of_issue_22_from_an_empty_folder():
+    """lopr_motion.json reuses no finished run: expanded without --from, it trains the VAE-GAN, the
+    paper's LOPR and every ego-frame LOPR itself, and builds its stores."""
+    from lopr_models.recipes.spec import expand
+
+    stages = expand(load_recipe(REPO / "recipes" / "lopr_motion.json"), {})
+    kinds = {n: s["kind"] for n, s in stages.items()}
+    assert "_done" not in kinds.values()
+    assert {n for n, k in kinds.items() if k in ("train_vaegan", "train_lopr")} == {
+        "table2.vaegan", "table2.lopr", "lopr_ego_frame.lopr_ego_cv", "lopr_ego_frame.lopr_ego_plan",
+        "lopr_residual.lopr_det_ego_cv", "lopr_ego_modalities.lopr_ego_all"}
+    assert {n for n, k in kinds.items() if k == "synthetic_store"} == {
+        "table2.store", "lopr_ego_modalities.camera_store", "lopr_ego_modalities.heldout_camera_store"}
+
+
+@pytest.mark.slow
+def test_the_motion_recipe_tiny_scores_the_issue_table(synth_store, vaegan_ckpt, tmp_path):
+    """lopr_motion.json at its tiny size, its trained models given (untrained tiny LOPRs); 40 s: its
+    evaluations are those of the other issue-22 recipes' tiny tests, and two speed benchmarks."""
+    import torch
+    from lopr_models import create_model, save_checkpoint
+
+    torch.manual_seed(0)
+
+    def tiny(name, **kw):
+        return save_checkpoint(create_model("lopr_tiny", **kw), tmp_path / name)
+
+    out = tmp_path / "motion"
+    run_recipe(REPO / "recipes" / "lopr_motion.json", out, size="tiny",
+               stores={"table2.store": synth_store, "table2.lopr": tiny("lopr"),
+                       "lopr_ego_frame.lopr_ego_cv": tiny("cv", ego_frame="constant_velocity"),
+                       "lopr_ego_frame.lopr_ego_plan": tiny("plan", ego_frame="planned"),
+                       "lopr_residual.lopr_det_ego_cv": tiny("det", ego_frame="constant_velocity", stochastic=False),
+                       "lopr_ego_modalities.camera_store": synth_store,
+                       "lopr_ego_modalities.heldout_camera_store": synth_store,
+                       "lopr_ego_modalities.lopr_ego_all": tiny("all", ego_frame="planned")},
+               jobs=0, say=lambda m: None)
+    paired = {s: {(p["a"], p["b"]) for p in json.loads((out / s / "paired.json").read_text())}
+              for s in ("eval_cv", "eval_plan", "eval_cv_heldout", "eval_plan_heldout")}
+    assert paired["eval_cv"] == paired["eval_cv_heldout"] and paired["eval_plan"] == paired["eval_plan_heldout"]
+    assert {("lopr_ego_cv", "ego_warp_cv"), ("lopr_ego_cv", "lopr_det_ego_cv"), ("lopr_det_ego_cv", "fixed_frame"),
+            ("lopr_ego_cv", "lopr")} <= paired["eval_cv"]
+    assert {("lopr_ego_plan", "ego_warp_plan"), ("lopr_ego_all", "lopr_ego_plan")} <= paired["eval_plan"]
+    speed = json.loads((out / "speed_ego_cv" / "stage.json").read_text())["output"]
+    assert speed["threshold"] == 0.4 and speed["temperature"] == 3 and speed["stochastic_hz"] > 0

@@ -92,3 +92,14 @@ def test_spec_options_come_from_one_table_in_any_order_and_unknown_ones_are_name
         describe_model("fixed_frame::ego=cv&decode=full")
     with pytest.raises(ValueError, match="model option 'ego=sideways': expected ego=cv"):
         describe_model("fixed_frame::ego=sideways")
+
+
+def test_the_spec_table_of_the_docs_names_every_option():
+    import re
+    from pathlib import Path
+
+    from lopr_models.spec_options import SPEC_OPTIONS
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "lopr_models.md").read_text()
+    table = doc.split("| spec | the model |", 1)[1].split("\n\n", 1)[0]
+    assert set(re.findall(r"::(\w+)=", table)) == set(SPEC_OPTIONS) | {"fill"}
