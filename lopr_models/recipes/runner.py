@@ -22,12 +22,17 @@ def exit_with_parent(parent_pid: int, interval: float = 1.0) -> None:
 
     A killed ``lopr recipe run`` (Ctrl-C twice, ``kill``, a lost session) would otherwise leave its stage
     processes training on, writing checkpoints into run directories that a restarted run is using.
-    A daemon thread polls the parent pid (portable, unlike Linux's ``PR_SET_PDEATHSIG``)."""
+    A daemon thread polls the parent pid (portable, unlike Linux's ``PR_SET_PDEATHSIG``). The stage's
+    own worker processes (a store build's or a synthetic world's pool) are killed first: they would
+    otherwise finish their scene on a core that the next run needs."""
+    import multiprocessing
     import threading
 
     def watch():
         while os.getppid() == parent_pid:
             time.sleep(interval)
+        for worker in multiprocessing.active_children():
+            worker.kill()
         os._exit(70)                        # no cleanup: the stage's own files stay as a resume point
 
     threading.Thread(target=watch, name="exit-with-runner", daemon=True).start()
