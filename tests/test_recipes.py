@@ -401,8 +401,9 @@ def test_the_motion_recipe_tiny_scores_the_issue_table(synth_store, vaegan_ckpt,
                        "lopr_ego_modalities.lopr_ego_all": tiny("all", ego_frame="planned")},
                jobs=0, say=lambda m: None)
     paired = {s: {(p["a"], p["b"]) for p in json.loads((out / s / "paired.json").read_text())}
-              for s in ("eval_cv", "eval_plan", "eval_cv_heldout", "eval_plan_heldout")}
-    assert paired["eval_cv"] == paired["eval_cv_heldout"] and paired["eval_plan"] == paired["eval_plan_heldout"]
+              for s in ("eval_cv", "eval_plan", "eval_fill", "eval_cv_heldout", "eval_plan_heldout", "eval_fill_heldout")}
+    assert all(paired[s] == paired[f"{s}_heldout"] for s in ("eval_cv", "eval_plan", "eval_fill"))
+    assert ("lopr_ego_cv_fill", "ego_warp_cv_fill") in paired["eval_fill"]
     assert {("lopr_ego_cv", "ego_warp_cv"), ("lopr_ego_cv", "lopr_det_ego_cv"), ("lopr_det_ego_cv", "fixed_frame"),
             ("lopr_ego_cv", "lopr")} <= paired["eval_cv"]
     assert {("lopr_ego_plan", "ego_warp_plan"), ("lopr_ego_all", "lopr_ego_plan")} <= paired["eval_plan"]
