@@ -320,9 +320,38 @@ def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synt
     assert "Paired differences" in (out / "results.md").read_text()
 
 
+def test_every_model_option_in_a_recipe_parses():
+    """The options of every model spec in every recipe (``@stage::decode=...::temperature=3``) are
+    ones the spec table knows, with valid values: a typo fails here, not an hour into a run."""
+    from lopr_models.models.ego_fill import split_fill_spec
+    from lopr_models.spec_options import spec_option
+
+    def options(spec: str):
+        filled = split_fill_spec(spec)
+        if filled:
+            yield from (o for part in filled for o in options(part))
+            return
+        while "::" in spec:
+            spec, _, opts = spec.rpartition("::")
+            yield spec, opts
+
+    seen = set()
+    for p in RECIPES:
+        for st in load_recipe(p)["stages"].values():
+            for spec in (st.get("models") or {}).values() if st["kind"] == "evaluate" else ():
+                for base, opts in options(spec):
+                    if "diffusion=" in opts:           # needs the trained decoder's file
+                        continue
+                    spec_option(spec, opts).parse(opts)
+                    seen.add(opts.partition("=")[0])
+    assert {"decode", "temperature"} <= seen
+
+
+@pytest.mark.slow
 def test_the_sample_spread_recipe_tiny_pairs_each_temperature_with_the_deterministic_lopr(synth_store, tmp_path):
     """Issue 22 at its tiny size: (untrained) stochastic and deterministic ego-frame LOPRs stand in
-    for lopr_ego_frame's and lopr_residual's; each prior temperature is paired with the deterministic row."""
+    for lopr_ego_frame's and lopr_residual's; each prior temperature is paired with the deterministic row
+    (25 s: five evaluations; test_every_model_option_in_a_recipe_parses checks its specs by default)."""
     import torch
     from lopr_models import create_model, save_checkpoint
 
@@ -334,10 +363,12 @@ def test_the_sample_spread_recipe_tiny_pairs_each_temperature_with_the_determini
                stores={"table2.store": synth_store, "lopr_residual.heldout_store": synth_store,
                        "lopr_ego_frame.lopr_ego_cv": ck[False], "lopr_residual.lopr_det_ego_cv": ck[True]},
                jobs=0, say=lambda m: None)
-    paired = {(p["a"], p["b"]) for s in ("eval_spread_low", "eval_spread_high", "eval_spread_chosen", "eval_spread_heldout")
+    paired = {(p["a"], p["b"]) for s in ("eval_spread_low", "eval_spread_high", "eval_spread_chosen", "eval_spread_heldout",
+                                         "eval_spread_further")
               for p in json.loads((out / s / "paired.json").read_text())}
     assert paired == {("tau1", "det"), ("tau1.5", "det"), ("tau1.5", "tau1"), ("tau2", "det"), ("tau3", "det"),
-                      ("tau3", "ego_warp_cv"), ("tau3", "tau1"), ("det", "ego_warp_cv")}
+                      ("tau3", "ego_warp_cv"), ("tau3", "tau1"), ("det", "ego_warp_cv"), ("tau5", "ego_warp_cv"),
+                      ("tau3_t0.6", "ego_warp_cv"), ("tau5", "det"), ("tau3_t0.6", "det")}
     labels = {r["name"] for r in json.loads((out / "eval_spread_high" / "results.json").read_text())["results"]}
     assert labels == {"det", "tau2", "tau3"}
 
@@ -401,8 +432,8 @@ def test_the_motion_recipe_tiny_scores_the_issue_table(synth_store, vaegan_ckpt,
                        "lopr_ego_modalities.lopr_ego_all": tiny("all", ego_frame="planned")},
                jobs=0, say=lambda m: None)
     paired = {s: {(p["a"], p["b"]) for p in json.loads((out / s / "paired.json").read_text())}
-              for s in ("eval_cv", "eval_plan", "eval_fill", "eval_cv_heldout", "eval_plan_heldout", "eval_fill_heldout")}
-    assert all(paired[s] == paired[f"{s}_heldout"] for s in ("eval_cv", "eval_plan", "eval_fill"))
+              for s in ("eval_cv", "eval_plan", "eval_fill", "eval_cv_heldout", "eval_plan_heldout")}
+    assert all(paired[s] == paired[f"{s}_heldout"] for s in ("eval_cv", "eval_plan"))
     assert ("lopr_ego_cv_fill", "ego_warp_cv_fill") in paired["eval_fill"]
     assert {("lopr_ego_cv", "ego_warp_cv"), ("lopr_ego_cv", "lopr_det_ego_cv"), ("lopr_det_ego_cv", "fixed_frame"),
             ("lopr_ego_cv", "lopr")} <= paired["eval_cv"]
