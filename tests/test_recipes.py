@@ -364,7 +364,7 @@ def test_the_sample_spread_recipe_tiny_pairs_each_temperature_with_the_determini
                        "lopr_ego_frame.lopr_ego_cv": ck[False], "lopr_residual.lopr_det_ego_cv": ck[True]},
                jobs=0, say=lambda m: None)
     paired = {(p["a"], p["b"]) for s in ("eval_spread_low", "eval_spread_high", "eval_spread_chosen", "eval_spread_heldout",
-                                         "eval_spread_further")
+                                         "eval_spread_further", "eval_spread_further_heldout")
               for p in json.loads((out / s / "paired.json").read_text())}
     assert paired == {("tau1", "det"), ("tau1.5", "det"), ("tau1.5", "tau1"), ("tau2", "det"), ("tau3", "det"),
                       ("tau3", "ego_warp_cv"), ("tau3", "tau1"), ("det", "ego_warp_cv"), ("tau5", "ego_warp_cv"),
@@ -439,4 +439,4 @@ def test_the_motion_recipe_tiny_scores_the_issue_table(synth_store, vaegan_ckpt,
             ("lopr_ego_cv", "lopr")} <= paired["eval_cv"]
     assert {("lopr_ego_plan", "ego_warp_plan"), ("lopr_ego_all", "lopr_ego_plan")} <= paired["eval_plan"]
     speed = json.loads((out / "speed_ego_cv" / "stage.json").read_text())["output"]
-    assert speed["threshold"] == 0.4 and speed["temperature"] == 3 and speed["stochastic_hz"] > 0
+    assert speed["threshold"] == 0.4 and speed["temperature"] == 5 and speed["stochastic_hz"] > 0
