@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from lopr_models.recipes import RecipeError, load_recipe, run_recipe
+from lopr_models.recipes.spec import expand
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = sorted((REPO / "recipes").glob("*.json"))
@@ -440,3 +441,22 @@ def test_the_motion_recipe_tiny_scores_the_issue_table(synth_store, vaegan_ckpt,
     assert {("lopr_ego_plan", "ego_warp_plan"), ("lopr_ego_all", "lopr_ego_plan")} <= paired["eval_plan"]
     speed = json.loads((out / "speed_ego_cv" / "stage.json").read_text())["output"]
     assert speed["threshold"] == 0.4 and speed["temperature"] == 5 and speed["stochastic_hz"] > 0
+
+
+def test_from_a_run_finds_a_stage_that_names_another_recipes(tmp_path):
+    """``--from outer=DIR`` for a stage that ``outer`` takes from ``inner`` (``recipe_stage``): the finished
+    run keeps it in ``inner.STAGE``, not ``STAGE``; a stage the run has not finished still stops the run."""
+    def write(name, stages):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"stages": stages}))
+    write("inner", {"store": {"kind": "synthetic_store"}})
+    write("outer", {"store": {"kind": "recipe_stage", "recipe": "inner", "stage": "store"}})
+    write("confirm", {"store": {"kind": "recipe_stage", "recipe": "outer", "stage": "store"},
+                      "eval": {"kind": "evaluate", "data": "@store"}})
+    run = tmp_path / "outer_run"
+    recipe = load_recipe(tmp_path / "confirm.json")
+    with pytest.raises(RecipeError, match="stage 'store' is not done"):
+        expand(recipe, {"outer": str(run)})
+    (run / "inner.store").mkdir(parents=True)
+    (run / "inner.store" / "stage.json").write_text(json.dumps({"output": "/data/store.zarr"}))
+    stages = expand(recipe, {"outer": str(run)})
+    assert stages["store"] == {"kind": "_done", "output": "/data/store.zarr"}

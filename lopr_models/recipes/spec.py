@@ -102,7 +102,7 @@ def expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
             continue
         other = load_recipe(folder / f"{st['recipe']}.json", recipe["_size"])
         if st["recipe"] in reuse:
-            done = Path(reuse[st["recipe"]]) / st["stage"] / DONE
+            done = Path(reuse[st["recipe"]]) / _stage_folder(other, st["stage"]) / DONE
             if not done.is_file():
                 raise RecipeError(f"--from {st['recipe']}={reuse[st['recipe']]}: its stage {st['stage']!r} is not done")
             stages[name] = {"kind": "_done", "output": json.loads(done.read_text())["output"]}
@@ -115,6 +115,20 @@ def expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
             stages.setdefault(_canonical(n, prefix), _rename_refs(sub[n], prefix))
         stages[name] = {"kind": "_alias", "of": prefix + st["stage"]}
     return stages
+
+
+def _stage_folder(recipe: dict, stage: str) -> str:
+    """The folder of ``stage`` in a finished run of ``recipe``: its own, or for a stage that names
+    another recipe's (``recipe_stage``) the folder of the stage it stands for (``lopr_motion``'s
+    ``lopr_ego_cv`` lives in ``lopr_ego_frame.lopr_ego_cv``)."""
+    st = recipe["stages"].get(stage)
+    if st is None:
+        raise RecipeError(f"recipe {recipe.get('name', '?')!r} has no stage {stage!r}")
+    if st["kind"] != "recipe_stage":
+        return stage
+    other = load_recipe(Path(recipe["_path"]).parent / f"{st['recipe']}.json", recipe["_size"])
+    inner = _stage_folder(other, st["stage"])
+    return inner if "." in inner else f"{st['recipe']}.{inner}"
 
 
 def _canonical(name: str, prefix: str) -> str:
