@@ -63,7 +63,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-from _common import add_device_args, chosen_devices, cpu_name, finish, peak_memory_mb, reporter  # noqa: E402  (benchmarks/ is on sys.path when a script runs)
+# benchmarks/ is on sys.path when a script runs
+from _common import add_device_args, chosen_devices, cpu_name, finish, peak_memory_mb, reporter  # noqa: E402
 
 def vaegan_config(spec: str):
     from lopr_models.models.vaegan import VAEGANConfig
@@ -330,8 +331,9 @@ def main(argv=None) -> dict:
     if "cuda" in results:
         goals["cuda_stochastic_ge_100hz"] = results["cuda"]["stochastic_hz"] >= 100
     out = {"device": primary["device"], **{k: primary[k] for k in keys},
-           "vaegan": args.vaegan, "conditioning": args.conditioning, "ego_frame": args.ego_frame, "decode": args.decode,
-           "threshold": args.threshold, "temperature": args.temperature, "fill": args.fill, "threads": args.threads, "cpu": cpu_name(), "torch": torch.__version__,
+           **{k: getattr(args, k) for k in ("vaegan", "conditioning", "ego_frame", "decode", "threshold", "temperature",
+                                             "fill", "threads")},
+           "cpu": cpu_name(), "torch": torch.__version__,
            "parameters": primary["parameters"], "goals": goals, "results": results,
            "timed": "model.predict(observed (1, 5, 128, 128), horizon=15, num_samples=K) inside inference_mode: "
                     "VAE-GAN encode of 5 frames + latent roll-out + VAE-GAN decode of 15 * K frames; "

@@ -46,6 +46,7 @@ from .registry import ConfigError, ModelEntry, UnknownModelError, config_from_di
 __all__ = ["FORMAT", "FORMAT_VERSION", "CONFIG_FILE", "SAFETENSORS_FILE", "EMA_FILE", "TRAINING_STATE_FILE",
            "save_checkpoint", "load_checkpoint", "load_training_state", "read_checkpoint_config",
            "checkpoint_model_config", "resolve_checkpoint", "is_checkpoint", "load_model", "describe_model",
+           "split_option", "spec_options",
            "CheckpointError", "CheckpointNotFound", "CheckpointModelUnknown", "CheckpointConfigInvalid",
            "CheckpointWeightsMismatch", "CheckpointUnsafe"]
 
@@ -410,6 +411,28 @@ def load_training_state(path: str | os.PathLike, device: Any = "cpu") -> dict | 
     return state
 
 
+def split_option(spec: str | os.PathLike) -> tuple[str, str] | None:
+    """``"BASE::OPTIONS"`` -> ``(BASE, OPTIONS)``, the outermost option (the last ``::``); None for a spec
+    without one. ``SEEN::fill=FILL`` is split first by :func:`~lopr_models.models.ego_fill.split_fill_spec`."""
+    base, sep, options = str(spec).rpartition("::")
+    return (base, options) if sep else None
+
+
+def spec_options(spec: str | os.PathLike) -> list[tuple[str, str]]:
+    """Every ``(BASE, OPTIONS)`` of a model spec, outermost first, through both specs of a fill
+    (``"@a::decode=residual::temperature=3::fill=@b::ego=cv"`` -> the temperature, the decode, then the ego)."""
+    from .models.ego_fill import split_fill_spec
+
+    filled = split_fill_spec(str(spec))
+    if filled:
+        return [o for part in filled for o in spec_options(part)]
+    out, rest = [], split_option(spec)
+    while rest:
+        out.append(rest)
+        rest = split_option(rest[0])
+    return out
+
+
 def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
     """``(label, source)`` of a model spec without building it: a registered name gives ``(name,
     "registry")``; a checkpoint or run directory ``("model:step_N", checkpoint path)``. Raises
@@ -420,10 +443,10 @@ def describe_model(spec: str | os.PathLike) -> tuple[str, str]:
     if filled:                                   # "SEEN::fill=FILL": the cells entering the grid from FILL
         (seen, s_src), (fill, f_src) = describe_model(filled[0]), describe_model(filled[1])
         return f"{seen}+fill:{fill}", f"{s_src}::fill={f_src}"
-    base, sep, options = str(spec).rpartition("::")
-    if sep:                                      # "BASE::OPTIONS" (lopr_models.spec_options)
+    if split := split_option(spec):            # "BASE::OPTIONS" (lopr_models.spec_options)
         from .spec_options import spec_option
 
+        base, options = split
         option = spec_option(str(spec), options)
         suffix = option.label(option.parse(options))
         label, source = describe_model(base)
@@ -464,10 +487,10 @@ def load_model(spec: str | os.PathLike, device: Any = "cpu", weights: str = "aut
         model = EgoFilled(seen, fill, EgoFillConfig(motion=ego_motion_of(seen))).eval()
         model.model_label = describe_model(spec)[0]
         return model
-    base, sep, options = str(spec).rpartition("::")
-    if sep:                                      # "BASE::OPTIONS" (lopr_models.spec_options)
+    if split := split_option(spec):            # "BASE::OPTIONS" (lopr_models.spec_options)
         from .spec_options import spec_option
 
+        base, options = split
         option = spec_option(str(spec), options)
         settings = option.parse(options)
         load = lambda path: load_checkpoint(resolve_checkpoint(Path(path)), device=device, weights=weights)  # noqa: E731

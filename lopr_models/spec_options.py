@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .spec_fields import option_fields
+from .spec_fields import MAX_TEMPERATURE, number_field, option_fields
 
 __all__ = ["SpecOption", "option_fields", "spec_option", "SPEC_OPTIONS"]
 
@@ -67,7 +67,7 @@ def _wrap_decode(model, fields: dict, load):
     if not isinstance(model, LOPR):
         raise ValueError(f"model option decode= applies to a LOPR, {getattr(model, 'model_label', '')} is a "
                          f"{type(model).__name__}")
-    return model.with_decode(**fields)
+    return model.with_prediction(**fields)
 
 
 def _decode_label(fields: dict) -> str:
@@ -76,15 +76,9 @@ def _decode_label(fields: dict) -> str:
 
 
 def _temperature(options: str) -> float:
-    expected = "temperature=TAU (a number in (0, 100])"
+    expected = f"temperature=TAU (a number in (0, {MAX_TEMPERATURE:g}])"
     raw = option_fields(options, ("temperature",), expected)["temperature"]
-    try:
-        tau = float(raw)
-    except ValueError:
-        raise ValueError(f"model option {options!r}: expected {expected}") from None
-    if not 0 < tau <= 100:
-        raise ValueError(f"model option {options!r}: expected {expected}")
-    return tau
+    return number_field(options, raw, expected, low=0.0, high=MAX_TEMPERATURE)
 
 
 def _wrap_temperature(model, tau: float, load):
@@ -93,7 +87,7 @@ def _wrap_temperature(model, tau: float, load):
     if not isinstance(model, LOPR) or not model.is_stochastic:
         raise ValueError(f"model option temperature= applies to a stochastic LOPR, {getattr(model, 'model_label', '')} "
                          f"is a {'deterministic ' if isinstance(model, LOPR) else ''}{type(model).__name__}")
-    return model.with_temperature(tau)
+    return model.with_prediction(sample_temperature=tau)
 
 
 def _diffusion(options: str):

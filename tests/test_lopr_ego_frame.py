@@ -71,7 +71,7 @@ def test_residual_decoding_keeps_the_observed_frame_where_the_forecast_does_not_
     torch.testing.assert_close(out, ref, atol=1e-6, rtol=0)
     moving = make_model("lopr_deterministic", ego_frame=motion, decode="residual", change_threshold=0.999)
     torch.testing.assert_close(moving.predict(obs, 6, 2, conditioning=cond), ref, atol=1e-6, rtol=0)  # all dropped
-    full = model.with_decode("full").predict(obs, 6, 2, conditioning=cond)
+    full = model.with_prediction(decode="full").predict(obs, 6, 2, conditioning=cond)
     assert (full - ref).abs().max() > 0.05            # decoded whole, the frame is the VAE-GAN's
     with pytest.raises(ValueError, match="set ego_frame too"):
         make_model("lopr", decode="residual")
@@ -130,6 +130,20 @@ def test_the_temperature_option_spreads_the_prior_samples_and_chains_after_the_d
         CK.load_model(f"{tmp_path / 'det'}::temperature=2")
     with pytest.raises(ValueError, match="sample_temperature must be in"):
         make_model("lopr", sample_temperature=-1.0)
+    for bad in ("temperature=nan", "temperature=101"):
+        with pytest.raises(ValueError, match=r"expected temperature=TAU \(a number in \(0, 100\]\)"):
+            CK.load_model(f"{tmp_path / 'ck'}::{bad}")
+    with pytest.raises(ValueError, match="d_model change the model"):
+        base.with_prediction(d_model=8)
+
+
+def test_spec_options_walks_every_option_of_a_spec_outermost_first():
+    from lopr_models.checkpoint import spec_options
+
+    assert spec_options("runs/a") == []
+    assert spec_options("@a::decode=residual&threshold=0.4::temperature=5") == [
+        ("@a::decode=residual&threshold=0.4", "temperature=5"), ("@a", "decode=residual&threshold=0.4")]
+    assert spec_options("@a::temperature=3::fill=@b::ego=cv") == [("@a", "temperature=3"), ("@b", "ego=cv")]
 
 
 def test_fill_takes_the_cells_entering_the_grid_from_the_second_model_and_the_rest_from_the_first():

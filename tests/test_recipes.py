@@ -324,23 +324,14 @@ def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synt
 def test_every_model_option_in_a_recipe_parses():
     """The options of every model spec in every recipe (``@stage::decode=...::temperature=3``) are
     ones the spec table knows, with valid values: a typo fails here, not an hour into a run."""
-    from lopr_models.models.ego_fill import split_fill_spec
+    from lopr_models.checkpoint import spec_options
     from lopr_models.spec_options import spec_option
-
-    def options(spec: str):
-        filled = split_fill_spec(spec)
-        if filled:
-            yield from (o for part in filled for o in options(part))
-            return
-        while "::" in spec:
-            spec, _, opts = spec.rpartition("::")
-            yield spec, opts
 
     seen = set()
     for p in RECIPES:
         for st in load_recipe(p)["stages"].values():
             for spec in (st.get("models") or {}).values() if st["kind"] == "evaluate" else ():
-                for base, opts in options(spec):
+                for base, opts in spec_options(spec):
                     if "diffusion=" in opts:           # needs the trained decoder's file
                         continue
                     spec_option(spec, opts).parse(opts)

@@ -77,8 +77,11 @@ from torch import Tensor, nn
 
 EGO_FRAMES = ("none", "constant_velocity", "planned")
 DECODES = ("full", "residual")
+#: the ``LOPRConfig`` fields that change how a trained LOPR predicts, not its weights (``LOPR.with_prediction``)
+PREDICTION_FIELDS = ("decode", "change_threshold", "sample_temperature")
 
 from ..registry import register_model
+from ..spec_fields import MAX_TEMPERATURE, number_field, option_fields
 from .base import Predictor
 from .conditioning import ConditioningConfig, ConditioningEncoder
 from .vaegan import TINY_FIELDS as _VAEGAN_TINY, VAEGAN, VAEGANConfig
@@ -183,8 +186,8 @@ class LOPRConfig:
             raise ValueError(f"decode must be one of {', '.join(DECODES)}, got {self.decode!r}")
         if not 0 <= self.change_threshold < 1:
             raise ValueError(f"change_threshold must be in [0, 1), got {self.change_threshold!r}")
-        if not 0 < self.sample_temperature <= 100:
-            raise ValueError(f"sample_temperature must be in (0, 100], got {self.sample_temperature!r}")
+        if not 0 < self.sample_temperature <= MAX_TEMPERATURE:
+            raise ValueError(f"sample_temperature must be in (0, {MAX_TEMPERATURE:g}], got {self.sample_temperature!r}")
         if self.decode == "residual" and self.ego_frame == "none":
             raise ValueError("decode='residual' adds the decoded change to the last observed frame, which only "
                              "stands still in the last observed ego frame: set ego_frame too")
@@ -466,7 +469,6 @@ CONDITIONED_VARIANTS = {k: {m: bool(v) for m, v in d.items()} for k, d in CONDIT
 def parse_decode_option(options: str) -> dict:
     """``"decode=residual[&threshold=T]"`` or ``"decode=full"`` (a model spec's options) -> the
     ``LOPRConfig`` fields they set; one-line errors."""
-    from ..spec_fields import option_fields
 
     expected = "decode=residual[&threshold=T] or decode=full"
     raw = option_fields(options, ("decode", "threshold"), expected)
@@ -474,10 +476,7 @@ def parse_decode_option(options: str) -> dict:
         raise ValueError(f"model option {options!r}: expected {expected}")
     fields: dict = {"decode": raw["decode"]}
     if "threshold" in raw:
-        try:
-            fields["change_threshold"] = float(raw["threshold"])
-        except ValueError:
-            raise ValueError(f"model option {options!r}: expected {expected} (T a number)") from None
+        fields["change_threshold"] = number_field(options, raw["threshold"], expected + " (T a number)")
     return fields
 
 
@@ -1001,18 +1000,19 @@ class LOPR(Predictor):
             out = out.expand(b, num_samples, *out.shape[2:]).clone()
         return out.to(dev)
 
-    def with_temperature(self, temperature: float) -> "LOPR":
-        """This model (same weights) sampling the prior at ``temperature`` (``LOPRConfig.sample_temperature``)."""
+    def with_prediction(self, **fields) -> "LOPR":
+        """This model (same weights) predicting with other prediction-time settings: ``decode``,
+        ``change_threshold`` (``LOPRConfig.decode``) and ``sample_temperature``; a field the weights
+        depend on is refused. ``decode`` alone resets ``change_threshold`` to 0 (a threshold belongs
+        to the decode it was chosen with)."""
         from dataclasses import replace
 
-        self.config = replace(self.config, sample_temperature=temperature)
-        return self
-
-    def with_decode(self, decode: str, change_threshold: float = 0.0) -> "LOPR":
-        """This model (same weights) decoding its forecasts by ``decode`` (see ``LOPRConfig.decode``)."""
-        from dataclasses import replace
-
-        self.config = replace(self.config, decode=decode, change_threshold=change_threshold)
+        bad = sorted(set(fields) - set(PREDICTION_FIELDS))
+        if bad:
+            raise ValueError(f"with_prediction sets {', '.join(PREDICTION_FIELDS)}; {', '.join(bad)} change the model")
+        if "decode" in fields:
+            fields.setdefault("change_threshold", 0.0)
+        self.config = replace(self.config, **fields)
         return self
 
     # ------------------------------------------------------------------------------ ego frame
