@@ -112,9 +112,43 @@ class ModelResult:
 
 
 class _Acc:
+    """One model's per-window figures at one horizon (pickled into the progress file after each batch)."""
+
     def __init__(self):
         self.is_seq, self.is_frames, self.mse, self.ssim, self.f1 = [], [], [], [], []
         self.tc, self.tc_true = [], []
+
+    def add(self, pred: np.ndarray, target: np.ndarray, tc_true: np.ndarray, threads: int):
+        """Score a batch: ``pred`` ``(B, K, T, H, W)`` against ``target`` ``(B, T, H, W)``. Returns the
+        IS of every sample and frame ``(B, K, T)``, the best-of-K IS ``(B, T)`` and the chosen sample ``(B,)``."""
+        is_v = M.image_similarity(pred, target[:, None], num_threads=threads)
+        best, choice = M.best_of_k(is_v)
+        chosen = pred[np.arange(pred.shape[0]), choice]
+        self.is_seq += best.mean(axis=1).tolist()
+        self.is_frames.append(best)
+        self.mse += np.asarray(M.mse(chosen, target)).mean(axis=1).tolist()
+        self.ssim += np.asarray(M.ssim(chosen, target)).mean(axis=1).tolist()
+        tp, fp, fn = (c.sum(axis=1) for c in M.occupied_confusion(chosen, target))
+        den = 2 * tp + fp + fn
+        self.f1 += np.where(den > 0, 2 * tp / np.maximum(den, 1), np.nan).tolist()
+        self.tc += _consecutive_is(chosen, threads).tolist()
+        self.tc_true += tc_true.tolist()
+        return is_v, best, choice
+
+    def metrics(self, horizon: int, observed: int, samples: int) -> HorizonMetrics:
+        hm = HorizonMetrics(int(horizon), observed, n_sequences=len(self.is_seq), samples=samples)
+        hm.is_mean, hm.is_sem = _summary(self.is_seq)
+        hm.is_per_sequence = [float(v) for v in self.is_seq]
+        hm.mse_mean, hm.mse_sem = _summary(self.mse)
+        hm.ssim_mean, hm.ssim_sem = _summary(self.ssim)
+        hm.f1_mean, hm.f1_sem = _summary(self.f1)
+        hm.n_f1 = int(np.isfinite(self.f1).sum())
+        hm.tc_mean, hm.tc_sem = _summary(self.tc)
+        hm.tc_true_mean, hm.tc_true_sem = _summary(self.tc_true)
+        if self.is_frames:
+            cm, cs = M.summarize(np.concatenate(self.is_frames), axis=0)
+            hm.is_curve_mean, hm.is_curve_sem = np.atleast_1d(cm).tolist(), np.atleast_1d(cs).tolist()
+        return hm
 
 
 def _summary(values: list) -> tuple[float, float]:
@@ -153,21 +187,8 @@ def _batches(ds, indices: np.ndarray, batch_size: int, workers: int):
     return DataLoader(Subset(ds, indices.tolist()), batch_size=batch_size, shuffle=False, num_workers=workers)
 
 
-def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any], horizons: Sequence[int] = (15, 30),
-             observed: int = 5, samples: int = 10, rate_hz: float | None = 10.0, window_step: int | None = None,
-             max_sequences: int | None = None, batch_size: int = 4, device: str = "cpu",
-             split_kind: str = "auto", seed: int = 0, gifs: int = 0, out: str | os.PathLike | None = None,
-             speed_runs: int = 10, speed_horizon: int = 15, workers: int = 0,
-             progress: Callable[[str], None] | None = None, recon_frames: int | None = 200,
-             weights: str = "auto") -> list[ModelResult]:
-    """Evaluate ``models`` (model names: registered, checkpoint or run directories; ``(label, name)`` or
-    ``(label, model)`` pairs) on ``split`` of ``store``; ``weights`` chooses a checkpoint's weights
-    (``auto``: the EMA ones when it has them; ``ema``; ``raw``). Returns one :class:`ModelResult` per model; a horizon for which no window
-    fits has ``n_sequences == 0`` and a ``note``. GIFs (``gifs`` per model and horizon) go to
-    ``out/gifs`` through :func:`ogmkit.viz.render_forecast`."""
-    say = progress or (lambda _msg: None)
-    if isinstance(samples, bool) or samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples!r}")
+def _load_models(models: Sequence[Any], device: str, weights: str) -> list[tuple[str, str, Any]]:
+    """``(label, source, predictor)`` of each model: a name, a ``(label, name)`` or a ``(label, model)`` pair."""
     loaded = []
     for m in models:
         if isinstance(m, (str, os.PathLike)):
@@ -182,12 +203,139 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
             loaded.append((label, "given", require_predictor(model, label).to(device).eval()))
     if not loaded:
         raise ValueError("no model to evaluate")
-    want = set()
     for _, _, model in loaded:
         bad = set(model.conditioning_keys) - set(CONDITIONING_KEYS)
         if bad:
             raise ValueError(f"{type(model).__name__}.conditioning_keys has unknown keys {sorted(bad)}")
-        want |= set(model.conditioning_keys)
+    return loaded
+
+
+def _evenly_spaced(n: int, count: int | None) -> np.ndarray:
+    """``count`` of the indices ``0 .. n - 1``, evenly spaced, ends included (all for None or ``count >= n``)."""
+    if count is None or count >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max(1, int(count))).round().astype(np.int64))
+
+
+@dataclass
+class _SpeedWindow:
+    """The observed window the speed and memory figures time (the one of the longest horizon)."""
+
+    observed: Any = None             #: (1, T_O, H, W) tensor
+    horizon: int = 0
+    conditioning: dict = field(default_factory=dict)
+
+    def offer(self, batch: dict, obs: torch.Tensor, horizon: int) -> None:
+        if self.observed is None or horizon > self.horizon:   # the longest window: every model can forecast from it
+            self.observed, self.horizon = obs[:1].clone(), horizon
+            self.conditioning = {k: v[:1] for k, v in batch.items()
+                                 if k in CONDITIONING_KEYS and isinstance(v, torch.Tensor)}
+
+
+def _render_gif(gif_dir: Path, label: str, batch: dict, b: int, obs, target, pred, choice, is_v, best, grid,
+                observed: int, horizon: int) -> str:
+    """The GIF of window ``b`` of a batch: the chosen sample first, then two others."""
+    from ogmkit.viz import render_forecast
+
+    K = pred.shape[1]
+    order = [int(choice[b])] + [k for k in range(K) if k != int(choice[b])][:2]
+    f = gif_dir / f"{_safe(label)}_{observed}-{horizon}_{_safe(batch['scene'][b])}_{int(batch['start'][b]):05d}.gif"
+    f.parent.mkdir(parents=True, exist_ok=True)
+    render_forecast(obs[b].numpy(), target[b], pred[b, order], grid, f, is_values=is_v[b, order],
+                    title=f"{label} {batch['scene'][b]} @{int(batch['start'][b])} IS {best[b].mean():.2f}")
+    return str(f)
+
+
+def _score_horizon(ds, idx: np.ndarray, loaded, results, h: int, observed: int, batch_size: int, workers: int,
+                   device: str, seed: int, tracker, speed: _SpeedWindow, gif_dir: Path | None, gifs: int,
+                   say) -> list[_Acc]:
+    """Every model's forecasts of the windows ``idx`` of ``ds``, scored; resumes from and saves to ``tracker``."""
+    gif_at = set(_evenly_spaced(len(idx), min(gifs, len(idx))).tolist()) if gif_dir is not None else set()
+    accs, pos = [_Acc() for _ in loaded], 0
+    gens = [torch.Generator(device=device).manual_seed(seed) for _ in loaded]
+    saved = tracker.load(h) if tracker is not None else None
+    if saved is not None and saved["windows"] == len(idx):       # an interrupted run of this evaluation
+        accs, pos = saved["accs"], saved["pos"]
+        for g, state in zip(gens, saved["generators"]):
+            g.set_state(state)
+        for r, made in zip(results, saved["gifs"]):
+            r.gifs = list(made)
+        if saved["speed"] is not None:
+            speed.observed, speed.horizon, speed.conditioning = saved["speed"]
+        say(f"{observed}->{h}: resuming after {pos} of {len(idx)} windows ({tracker.dir})")
+    for batch in _batches(ds, idx[pos:], batch_size, workers):
+        ogm = batch["ogm"]
+        obs, target = ogm[:, :observed], ogm[:, observed:].numpy()
+        speed.offer(batch, obs, h)
+        threads = max(1, torch.get_num_threads())
+        tc_true = _consecutive_is(target, threads)
+        for mi, (label, _, model) in enumerate(loaded):
+            cond = {k: (batch[k].to(device) if isinstance(batch[k], torch.Tensor) else batch[k])
+                    for k in model.conditioning_keys if k in batch}
+            with torch.inference_mode():
+                pred = model.predict(obs.to(device), int(h), results[mi].samples, conditioning=cond,
+                                     generator=gens[mi])
+            pred = pred.float().cpu().numpy()
+            is_v, best, choice = accs[mi].add(pred, target, tc_true, threads)
+            for b in range(obs.shape[0]):
+                if pos + b in gif_at:
+                    results[mi].gifs.append(_render_gif(gif_dir, label, batch, b, obs, target, pred, choice, is_v,
+                                                        best, ds.grid, observed, h))
+        pos += obs.shape[0]
+        if tracker is not None:
+            tracker.save(h, dict(windows=len(idx), pos=pos, accs=accs, generators=[g.get_state() for g in gens],
+                                 gifs=[list(r.gifs) for r in results],
+                                 speed=None if speed.observed is None else
+                                 (speed.observed, speed.horizon, speed.conditioning)))
+    return accs
+
+
+def _latent_space_is(loaded, results, store, scenes, max_frames, say) -> None:
+    """Reconstruction IS of each model's latent space: the VAE-GAN itself, or the one a LOPR model decodes with."""
+    for (label, _, model), r in zip(loaded, results):
+        own = (hasattr(model, "encode") and hasattr(model, "decode")) or callable(getattr(model, "reconstruct", None))
+        vae = model if own else getattr(model, "vaegan", None)
+        if isinstance(vae, torch.nn.Module):
+            from .reconstruction import reconstruction_is
+            rec = reconstruction_is(vae, store, scenes=scenes, max_frames=max_frames)
+            r.is_recon, r.is_recon_sem = float(rec["is_recon"]), float(rec["is_recon_sem"])
+            say(f"  {label}: IS_recon {r.is_recon:.3f} ± {r.is_recon_sem:.3f} over {rec['n_frames']} frames")
+
+
+def _time_models(loaded, results, speed: _SpeedWindow, speed_horizon: int, runs: int, say) -> None:
+    """Hz and memory of one prediction of each model, on the speed window."""
+    # The timed window's conditioning covers the longest evaluated horizon: a model that reads the
+    # planned poses cannot forecast further, so evaluations of shorter horizons time that many frames.
+    timed_h = min(speed_horizon, speed.horizon) if speed.horizon else speed_horizon
+    # All timings first, then all memory figures (the memory probe changes glibc's mmap threshold).
+    for (label, _, model), r in zip(loaded, results):
+        cond = {k: v for k, v in speed.conditioning.items() if k in model.conditioning_keys}
+        s = measure_speed(model, speed.observed, horizon=timed_h, runs=runs, conditioning=cond)
+        r.hz, r.seconds_per_prediction, r.speed_horizon = s["hz"], s["seconds"], timed_h
+    for (label, _, model), r in zip(loaded, results):
+        cond = {k: v for k, v in speed.conditioning.items() if k in model.conditioning_keys}
+        s = measure_memory(model, speed.observed, horizon=timed_h, conditioning=cond)
+        r.memory_mb, r.memory_kind = s["memory_mb"], s["memory_kind"]
+        say(f"  {label}: {r.hz:.1f} Hz, {r.memory_mb:.1f} MB")
+
+
+def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any], horizons: Sequence[int] = (15, 30),
+             observed: int = 5, samples: int = 10, rate_hz: float | None = 10.0, window_step: int | None = None,
+             max_sequences: int | None = None, batch_size: int = 4, device: str = "cpu",
+             split_kind: str = "auto", seed: int = 0, gifs: int = 0, out: str | os.PathLike | None = None,
+             speed_runs: int = 10, speed_horizon: int = 15, workers: int = 0,
+             progress: Callable[[str], None] | None = None, recon_frames: int | None = 200,
+             weights: str = "auto") -> list[ModelResult]:
+    """Evaluate ``models`` (model names: registered, checkpoint or run directories; ``(label, name)`` or
+    ``(label, model)`` pairs) on ``split`` of ``store``; ``weights`` chooses a checkpoint's weights
+    (``auto``: the EMA ones when it has them; ``ema``; ``raw``). Returns one :class:`ModelResult` per model;
+    a horizon for which no window fits has ``n_sequences == 0`` and a ``note``. GIFs (``gifs`` per model and
+    horizon) go to ``out/gifs`` through :func:`ogmkit.viz.render_forecast`."""
+    say = progress or (lambda _msg: None)
+    if isinstance(samples, bool) or samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples!r}")
+    loaded = _load_models(models, device, weights)
+    want = set().union(*(set(model.conditioning_keys) for _, _, model in loaded))
     results = [ModelResult(name=label, source=src, stochastic=model.is_stochastic,
                            samples=samples if model.is_stochastic else 1, device=str(device),
                            weights=getattr(model, "weights_used", "raw" if src != "registry" else "init"))
@@ -198,144 +346,38 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         horizons=[int(h) for h in horizons], samples=samples, rate_hz=rate_hz, window_step=window_step,
         max_sequences=max_sequences, batch_size=batch_size, seed=seed, device=str(device), gifs=gifs,
         models=[(label, model_digest(model)) for label, _, model in loaded]))
-    speed_input, speed_h, speed_cond = None, 0, {}
-    grid = None
-    evaluated = False
+    speed, ds = _SpeedWindow(), None
     for h in horizons:
         try:
-            ds = OGMSequenceDataset(store, split=split, split_kind=split_kind, observed=observed, future=int(h),
-                                    rate_hz=rate_hz, window_step=window_step, cameras="camera" in want,
-                                    maps="map" in want, trajectory=bool({"trajectory", "pose"} & want),
-                                    location="location" in want, augment=False)
+            hds = OGMSequenceDataset(store, split=split, split_kind=split_kind, observed=observed, future=int(h),
+                                     rate_hz=rate_hz, window_step=window_step, cameras="camera" in want,
+                                     maps="map" in want, trajectory=bool({"trajectory", "pose"} & want),
+                                     location="location" in want, augment=False)
         except NoWindowsError as e:
             say(f"{observed}->{h}: skipped: {e}")
             for r in results:
                 r.horizons[int(h)] = HorizonMetrics(int(h), observed, note=str(e))
             continue
-        if grid is None:
+        if ds is None:
             for _, _, model in loaded:
-                use_grid(model, ds.grid)          # the ego warps move cells by the store's cell size
-        grid = ds.grid
-        evaluated = True
-        n = len(ds)
-        idx = np.arange(n)
-        if max_sequences is not None and max_sequences < n:
-            idx = np.unique(np.linspace(0, n - 1, max(1, int(max_sequences))).round().astype(np.int64))
-        gif_at = set(np.unique(np.linspace(0, len(idx) - 1, min(gifs, len(idx))).round().astype(int)).tolist()) \
-            if gif_dir is not None else set()
-        say(f"{observed}->{h}: {len(idx)} of {n} windows from {len(ds.scene_info)} scenes")
-        accs = [_Acc() for _ in loaded]
-        pos = 0
-        gens = [torch.Generator(device=device).manual_seed(seed) for _ in loaded]
-        saved = tracker.load(h) if tracker is not None else None
-        if saved is not None and saved["windows"] == len(idx):       # an interrupted run of this evaluation
-            accs, pos = saved["accs"], saved["pos"]
-            for g, state in zip(gens, saved["generators"]):
-                g.set_state(state)
-            for r, made in zip(results, saved["gifs"]):
-                r.gifs = list(made)
-            if saved["speed"] is not None:
-                speed_input, speed_h, speed_cond = saved["speed"]
-            say(f"{observed}->{h}: resuming after {pos} of {len(idx)} windows ({tracker.dir})")
-        for batch in _batches(ds, idx[pos:], batch_size, workers):
-            ogm = batch["ogm"]
-            obs, target = ogm[:, :observed], ogm[:, observed:].numpy()
-            if speed_input is None or h > speed_h:            # the longest window: every model can forecast from it
-                speed_input, speed_h = obs[:1].clone(), h
-                speed_cond = {k: v[:1] for k, v in batch.items()
-                              if k in CONDITIONING_KEYS and isinstance(v, torch.Tensor)}
-            B = obs.shape[0]
-            threads = max(1, torch.get_num_threads())
-            tc_true = _consecutive_is(target, threads)
-            for mi, (label, _, model) in enumerate(loaded):
-                cond = {k: (batch[k].to(device) if isinstance(batch[k], torch.Tensor) else batch[k])
-                        for k in model.conditioning_keys if k in batch}
-                K = results[mi].samples
-                with torch.inference_mode():
-                    pred = model.predict(obs.to(device), int(h), K, conditioning=cond, generator=gens[mi])
-                pred = pred.float().cpu().numpy()
-                is_v = M.image_similarity(pred, target[:, None], num_threads=threads)
-                best, choice = M.best_of_k(is_v)
-                chosen = pred[np.arange(B), choice]
-                a = accs[mi]
-                a.is_seq += best.mean(axis=1).tolist()
-                a.is_frames.append(best)
-                a.mse += np.asarray(M.mse(chosen, target)).mean(axis=1).tolist()
-                a.ssim += np.asarray(M.ssim(chosen, target)).mean(axis=1).tolist()
-                tp, fp, fn = (c.sum(axis=1) for c in M.occupied_confusion(chosen, target))
-                den = 2 * tp + fp + fn
-                a.f1 += np.where(den > 0, 2 * tp / np.maximum(den, 1), np.nan).tolist()
-                a.tc += _consecutive_is(chosen, threads).tolist()
-                a.tc_true += tc_true.tolist()
-                for b in range(B):
-                    if pos + b in gif_at:
-                        order = [int(choice[b])] + [k for k in range(K) if k != int(choice[b])][:2]
-                        f = gif_dir / f"{_safe(label)}_{observed}-{h}_{_safe(batch['scene'][b])}_" \
-                                      f"{int(batch['start'][b]):05d}.gif"
-                        f.parent.mkdir(parents=True, exist_ok=True)
-                        from ogmkit.viz import render_forecast
-                        render_forecast(obs[b].numpy(), target[b], pred[b, order], grid, f,
-                                        is_values=is_v[b, order],
-                                        title=f"{label} {batch['scene'][b]} @{int(batch['start'][b])} "
-                                              f"IS {best[b].mean():.2f}")
-                        results[mi].gifs.append(str(f))
-            pos += B
-            if tracker is not None:
-                tracker.save(h, dict(windows=len(idx), pos=pos, accs=accs, generators=[g.get_state() for g in gens],
-                                     gifs=[list(r.gifs) for r in results],
-                                     speed=None if speed_input is None else (speed_input, speed_h, speed_cond)))
-        for mi, r in enumerate(results):
-            a = accs[mi]
-            hm = HorizonMetrics(int(h), observed, n_sequences=len(a.is_seq), samples=r.samples)
-            hm.is_mean, hm.is_sem = _summary(a.is_seq)
-            hm.is_per_sequence = [float(v) for v in a.is_seq]
-            hm.mse_mean, hm.mse_sem = _summary(a.mse)
-            hm.ssim_mean, hm.ssim_sem = _summary(a.ssim)
-            hm.f1_mean, hm.f1_sem = _summary(a.f1)
-            hm.n_f1 = int(np.isfinite(a.f1).sum())
-            hm.tc_mean, hm.tc_sem = _summary(a.tc)
-            hm.tc_true_mean, hm.tc_true_sem = _summary(a.tc_true)
-            if a.is_frames:
-                cm, cs = M.summarize(np.concatenate(a.is_frames), axis=0)
-                hm.is_curve_mean, hm.is_curve_sem = np.atleast_1d(cm).tolist(), np.atleast_1d(cs).tolist()
-            r.horizons[int(h)] = hm
+                use_grid(model, hds.grid)          # the ego warps move cells by the store's cell size
+        ds = hds
+        idx = _evenly_spaced(len(ds), max_sequences)
+        say(f"{observed}->{h}: {len(idx)} of {len(ds)} windows from {len(ds.scene_info)} scenes")
+        accs = _score_horizon(ds, idx, loaded, results, int(h), observed, batch_size, workers, device, seed,
+                              tracker, speed, gif_dir, gifs, say)
+        for a, r in zip(accs, results):
+            r.horizons[int(h)] = hm = a.metrics(h, observed, r.samples)
             say(f"  {r.name}: IS {observed}->{h} {hm.is_mean:.3f} ± {hm.is_sem:.3f} over {hm.n_sequences}")
-    if speed_input is None:
-        # No window at any horizon: time on a blank observation of the store's grid.
-        from ogmkit.grid import GridSpec
-        from ogmkit.store import open_store
-        H, W = GridSpec.from_attr(open_store(store).attrs["grid"]).shape
-        speed_input = torch.full((1, observed, H, W), 0.5)
-    if not evaluated:                 # every horizon skipped: no table of n/a with exit 0
+    if ds is None:                    # every horizon skipped: no table of n/a with exit 0
         if tracker is not None:
             tracker.finish()
         notes = sorted({m.note for r in results for m in r.horizons.values() if m.note})
         raise NoWindowsError(f"nothing to evaluate: {'; '.join(notes)}")
-    # Reconstruction IS of each model's latent space: the VAE-GAN itself, or the one a LOPR model decodes with.
-    recon_scenes = sorted({name for (_, name) in ds.scene_info}) if "ds" in locals() else None
-    for (label, _, model), r in zip(loaded, results):
-        own = (hasattr(model, "encode") and hasattr(model, "decode")) or callable(getattr(model, "reconstruct", None))
-        vae = model if own else getattr(model, "vaegan", None)
-        if isinstance(vae, torch.nn.Module):
-            from .reconstruction import reconstruction_is
-            rec = reconstruction_is(vae, store, scenes=recon_scenes, max_frames=recon_frames)
-            r.is_recon, r.is_recon_sem = float(rec["is_recon"]), float(rec["is_recon_sem"])
-            say(f"  {label}: IS_recon {r.is_recon:.3f} ± {r.is_recon_sem:.3f} over {rec['n_frames']} frames")
+    _latent_space_is(loaded, results, store, sorted({name for (_, name) in ds.scene_info}), recon_frames, say)
     for (_, _, model), r in zip(loaded, results):
         r.params_m = sum(p.numel() for p in model.parameters()) / 1e6
-    # The timed window's conditioning covers the longest evaluated horizon: a model that reads the
-    # planned poses cannot forecast further, so evaluations of shorter horizons time that many frames.
-    timed_h = min(speed_horizon, speed_h) if speed_h else speed_horizon
-    # All timings first, then all memory figures (the memory probe changes glibc's mmap threshold).
-    for (label, _, model), r in zip(loaded, results):
-        cond = {k: v for k, v in speed_cond.items() if k in model.conditioning_keys}
-        s = measure_speed(model, speed_input, horizon=timed_h, runs=speed_runs, conditioning=cond)
-        r.hz, r.seconds_per_prediction, r.speed_horizon = s["hz"], s["seconds"], timed_h
-    for (label, _, model), r in zip(loaded, results):
-        cond = {k: v for k, v in speed_cond.items() if k in model.conditioning_keys}
-        s = measure_memory(model, speed_input, horizon=timed_h, conditioning=cond)
-        r.memory_mb, r.memory_kind = s["memory_mb"], s["memory_kind"]
-        say(f"  {label}: {r.hz:.1f} Hz, {r.memory_mb:.1f} MB")
+    _time_models(loaded, results, speed, speed_horizon, speed_runs, say)
     if tracker is not None:
         tracker.finish()
     return results
