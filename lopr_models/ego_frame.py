@@ -21,8 +21,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "MOTIONS", "STORE_RESOLUTION_M",
-           "grid_geometry", "OnStoreGrid"]
+__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "to_future_frames", "window_pose", "MOTIONS",
+           "STORE_RESOLUTION_M", "grid_geometry", "OnStoreGrid"]
 
 MOTIONS = ("constant_velocity", "planned")
 #: the cell size of the stores ``ogmkit build`` writes by default (ogmkit.grid.GridSpec)
@@ -116,3 +116,24 @@ def future_poses(pose: Tensor, t_obs: int, horizon: int, motion: str = "constant
     for _ in range(horizon - 1):
         steps.append(steps[-1] @ step)
     return torch.stack(steps, 1)
+
+
+def to_future_frames(forecast: Tensor, pose: Tensor, t_obs: int, motion: str, res: float,
+                     offset: tuple = (0.0, 0.0), unknown: float = 0.5) -> Tensor:
+    """A forecast made in the last observed ego frame, ``(B, K, F, H, W)``, each frame moved to its future
+    ego frame (:func:`future_poses` of ``motion``; every sample ``k`` moves the same way)."""
+    b, k, f = forecast.shape[:3]
+    fut = future_poses(pose, t_obs, f, motion)                                            # (B, F, 3, 3)
+    fut = fut[:, None].expand(b, k, *fut.shape[1:]).reshape(b * k, *fut.shape[1:])
+    out = warp_frames(forecast.reshape(b * k, *forecast.shape[2:]), fut, res, offset, unknown)
+    return out.view(forecast.shape).to(forecast.dtype)
+
+
+def window_pose(conditioning, who: str, device) -> Tensor:
+    """``conditioning["pose"]`` on ``device``: the window's ego poses in its last observed frame, which
+    ``who`` (the model, in words) needs; a one-line error when they are not given."""
+    pose = (conditioning or {}).get("pose")
+    if pose is None:
+        raise ValueError(f"{who} needs conditioning['pose'] (the window's ego poses in the last observed frame; "
+                         "OGMSequenceDataset(trajectory=True) gives them)")
+    return torch.as_tensor(pose, device=device)

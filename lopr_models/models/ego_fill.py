@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, future_poses, warp_frames
+from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, future_poses, warp_frames, window_pose
 from .base import Predictor, conditioning_for
 
 __all__ = ["EgoFillConfig", "EgoFilled", "ego_motion_of", "split_fill_spec", "FILL_OPTION"]
@@ -89,11 +89,8 @@ class EgoFilled(OnStoreGrid, Predictor):
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:
         cond = conditioning or {}
-        if cond.get("pose") is None:
-            raise ValueError("a filled ego-frame forecast (SEEN::fill=FILL) needs conditioning['pose'] (the window's "
-                             "ego poses in the last observed frame; OGMSequenceDataset(trajectory=True) gives them)")
+        pose = window_pose(cond, "a filled ego-frame forecast (SEEN::fill=FILL)", observed.device)
         seen = self.seen.predict(observed, horizon, num_samples, conditioning_for(self.seen, cond), generator)
         fill = self.fill.predict(observed, horizon, num_samples, conditioning_for(self.fill, cond), generator)
-        pose = torch.as_tensor(cond["pose"], device=observed.device)
         mask = self.seen_mask(pose, observed.shape[1], horizon, tuple(observed.shape[-2:]))
         return torch.where(mask[:, None], seen, fill.to(seen.dtype))

@@ -27,7 +27,8 @@ import torch
 from torch import Tensor
 
 from ..registry import register_model
-from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, future_poses, planar, warp_frames  # noqa: F401  (planar: re-exported)
+from ..ego_frame import (STORE_RESOLUTION_M, OnStoreGrid, future_poses, planar,  # noqa: F401  (planar: re-exported)
+                         warp_frames, window_pose)
 from .base import Predictor, conditioning_for
 
 __all__ = ["EgoWarpConfig", "EgoWarp", "EgoCompensated", "EGO_OPTIONS", "planar", "warp_last_frame"]
@@ -68,11 +69,7 @@ class EgoWarp(OnStoreGrid, Predictor):
 
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:
-        pose = (conditioning or {}).get("pose")
-        if pose is None:
-            raise ValueError(f"{self.registry_name or 'EgoWarp'} needs conditioning['pose'] (the window's ego poses "
-                             "in the last observed frame; OGMSequenceDataset(trajectory=True) gives them)")
-        pose = torch.as_tensor(pose, device=observed.device)
+        pose = window_pose(conditioning, self.registry_name or "EgoWarp", observed.device)
         if pose.ndim != 4 or pose.shape[0] != observed.shape[0] or pose.shape[-2:] != (4, 4):
             raise ValueError(f"conditioning['pose'] must be (B, T, 4, 4) with B = {observed.shape[0]}, "
                              f"got {tuple(pose.shape)}")
@@ -111,20 +108,11 @@ class EgoCompensated(OnStoreGrid, Predictor):
 
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:
-        from ..ego_frame import to_last_observed
+        from ..ego_frame import to_future_frames, to_last_observed
 
-        pose = (conditioning or {}).get("pose")
-        if pose is None:
-            raise ValueError("an ego-compensated model (MODEL::ego=...) needs conditioning['pose'] (the window's "
-                             "ego poses in the last observed frame; OGMSequenceDataset(trajectory=True) gives them)")
-        pose = torch.as_tensor(pose, device=observed.device)
+        pose = window_pose(conditioning, "an ego-compensated model (MODEL::ego=...)", observed.device)
         t_obs, cfg = observed.shape[1], self.config
         geometry = (cfg.resolution_m, tuple(cfg.ego_offset_m), cfg.unknown)
         aligned = to_last_observed(observed, pose[:, :t_obs], *geometry)
-        inner_cond = conditioning_for(self.inner, conditioning)
-        pred = self.inner.predict(aligned, horizon, num_samples, inner_cond, generator)        # (B, K, F, H, W)
-        b, k = pred.shape[:2]
-        future = future_poses(pose, t_obs, horizon, cfg.motion)                               # (B, F, 3, 3)
-        future = future[:, None].expand(b, k, *future.shape[1:]).reshape(b * k, *future.shape[1:])
-        out = warp_frames(pred.reshape(b * k, *pred.shape[2:]), future, *geometry)
-        return out.view(pred.shape).to(observed.dtype)
+        pred = self.inner.predict(aligned, horizon, num_samples, conditioning_for(self.inner, conditioning), generator)
+        return to_future_frames(pred, pose, t_obs, cfg.motion, *geometry).to(observed.dtype)

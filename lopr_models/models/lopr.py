@@ -629,11 +629,10 @@ class LOPR(Predictor):
         self.ego_geometry = grid_geometry(grid)
 
     def _window_pose(self, cond: dict) -> Tensor:
-        pose = cond.get("pose")
-        if pose is None:
-            raise ValueError(f"this LOPR forecasts in the last observed ego frame (ego_frame={self.config.ego_frame!r}) "
-                             "and needs conditioning['pose'] (OGMSequenceDataset(trajectory=True) gives it)")
-        return torch.as_tensor(pose, device=self.device)
+        from ..ego_frame import window_pose
+
+        return window_pose(cond, f"this LOPR forecasts in the last observed ego frame (ego_frame="
+                                 f"{self.config.ego_frame!r}) and", self.device)
 
     def to_ego_frame(self, frames: Tensor, pose: Tensor) -> Tensor:
         """``frames`` ``(B, T, H, W)`` seen from the last observed ego frame, given their poses in it
@@ -644,9 +643,6 @@ class LOPR(Predictor):
 
     def _to_future_frames(self, out: Tensor, pose: Tensor, t_obs: int) -> Tensor:
         """Forecasts ``(B, K, F, H, W)`` in the last observed frame -> each in its future ego frame."""
-        from ..ego_frame import future_poses, warp_frames
+        from ..ego_frame import to_future_frames
 
-        b, k, f = out.shape[:3]
-        fut = future_poses(pose, t_obs, f, self.config.ego_frame)
-        fut = fut[:, None].expand(b, k, *fut.shape[1:]).reshape(b * k, *fut.shape[1:])
-        return warp_frames(out.reshape(b * k, *out.shape[2:]), fut, *self.ego_geometry).view(out.shape).to(out.dtype)
+        return to_future_frames(out, pose, t_obs, self.config.ego_frame, *self.ego_geometry)
