@@ -434,6 +434,32 @@ def test_the_motion_recipe_tiny_scores_the_issue_table(synth_store, vaegan_ckpt,
     assert speed["threshold"] == 0.4 and speed["temperature"] == 5 and speed["stochastic_hz"] > 0
 
 
+@pytest.mark.slow
+def test_the_motion_confirmation_tiny_pairs_the_ego_frame_loprs_with_their_warps(synth_store, tmp_path):
+    """lopr_motion_confirm.json at its tiny size, lopr_motion's three ego-frame LOPRs given (untrained tiny
+    ones): it builds its own store of the fresh seed and pairs each LOPR with its warp."""
+    import torch
+    from lopr_models import create_model, save_checkpoint
+
+    torch.manual_seed(0)
+
+    def tiny(name, **kw):
+        return save_checkpoint(create_model("lopr_tiny", **kw), tmp_path / name)
+
+    out = tmp_path / "confirm"
+    run_recipe(REPO / "recipes" / "lopr_motion_confirm.json", out, size="tiny",
+               stores={"lopr_ego_frame.lopr_ego_cv": tiny("cv", ego_frame="constant_velocity"),
+                       "lopr_ego_frame.lopr_ego_plan": tiny("plan", ego_frame="planned"),
+                       "lopr_residual.lopr_det_ego_cv": tiny("det", ego_frame="constant_velocity", stochastic=False)},
+               jobs=0, say=lambda m: None)
+    paired = {s: {(p["a"], p["b"]) for p in json.loads((out / s / "paired.json").read_text())}
+              for s in ("eval_cv", "eval_plan")}
+    assert {("lopr_ego_cv", "ego_warp_cv"), ("lopr_ego_cv", "lopr_det_ego_cv")} <= paired["eval_cv"]
+    assert ("lopr_ego_plan", "ego_warp_plan") in paired["eval_plan"]
+    store = json.loads((out / "confirm_store" / "stage.json").read_text())["output"]
+    assert "confirm_store" in str(store)
+
+
 def test_from_a_run_finds_a_stage_that_names_another_recipes(tmp_path):
     """``--from outer=DIR`` for a stage that ``outer`` takes from ``inner`` (``recipe_stage``): the finished
     run keeps it in ``inner.STAGE``, not ``STAGE``; a stage the run has not finished still stops the run."""
