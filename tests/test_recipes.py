@@ -324,23 +324,14 @@ def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synt
 def test_every_model_option_in_a_recipe_parses():
     """The options of every model spec in every recipe (``@stage::decode=...::temperature=3``) are
     ones the spec table knows, with valid values: a typo fails here, not an hour into a run."""
-    from lopr_models.models.ego_fill import split_fill_spec
+    from lopr_models.checkpoint import spec_options
     from lopr_models.spec_options import spec_option
-
-    def options(spec: str):
-        filled = split_fill_spec(spec)
-        if filled:
-            yield from (o for part in filled for o in options(part))
-            return
-        while "::" in spec:
-            spec, _, opts = spec.rpartition("::")
-            yield spec, opts
 
     seen = set()
     for p in RECIPES:
         for st in load_recipe(p)["stages"].values():
             for spec in (st.get("models") or {}).values() if st["kind"] == "evaluate" else ():
-                for base, opts in options(spec):
+                for base, opts in spec_options(spec):
                     if "diffusion=" in opts:           # needs the trained decoder's file
                         continue
                     spec_option(spec, opts).parse(opts)
@@ -441,6 +432,32 @@ def test_the_motion_recipe_tiny_scores_the_issue_table(synth_store, vaegan_ckpt,
     assert {("lopr_ego_plan", "ego_warp_plan"), ("lopr_ego_all", "lopr_ego_plan")} <= paired["eval_plan"]
     speed = json.loads((out / "speed_ego_cv" / "stage.json").read_text())["output"]
     assert speed["threshold"] == 0.4 and speed["temperature"] == 5 and speed["stochastic_hz"] > 0
+
+
+@pytest.mark.slow
+def test_the_motion_confirmation_tiny_pairs_the_ego_frame_loprs_with_their_warps(synth_store, tmp_path):
+    """lopr_motion_confirm.json at its tiny size, lopr_motion's three ego-frame LOPRs given (untrained tiny
+    ones): it builds its own store of the fresh seed and pairs each LOPR with its warp."""
+    import torch
+    from lopr_models import create_model, save_checkpoint
+
+    torch.manual_seed(0)
+
+    def tiny(name, **kw):
+        return save_checkpoint(create_model("lopr_tiny", **kw), tmp_path / name)
+
+    out = tmp_path / "confirm"
+    run_recipe(REPO / "recipes" / "lopr_motion_confirm.json", out, size="tiny",
+               stores={"lopr_ego_frame.lopr_ego_cv": tiny("cv", ego_frame="constant_velocity"),
+                       "lopr_ego_frame.lopr_ego_plan": tiny("plan", ego_frame="planned"),
+                       "lopr_residual.lopr_det_ego_cv": tiny("det", ego_frame="constant_velocity", stochastic=False)},
+               jobs=0, say=lambda m: None)
+    paired = {s: {(p["a"], p["b"]) for p in json.loads((out / s / "paired.json").read_text())}
+              for s in ("eval_cv", "eval_plan")}
+    assert {("lopr_ego_cv", "ego_warp_cv"), ("lopr_ego_cv", "lopr_det_ego_cv")} <= paired["eval_cv"]
+    assert ("lopr_ego_plan", "ego_warp_plan") in paired["eval_plan"]
+    store = json.loads((out / "confirm_store" / "stage.json").read_text())["output"]
+    assert "confirm_store" in str(store)
 
 
 def test_from_a_run_finds_a_stage_that_names_another_recipes(tmp_path):

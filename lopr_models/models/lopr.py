@@ -65,9 +65,7 @@ docs/conditioning.md, "Using conditioning with LOPR".
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
@@ -75,410 +73,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-EGO_FRAMES = ("none", "constant_velocity", "planned")
-DECODES = ("full", "residual")
-
 from ..registry import register_model
 from .base import Predictor
-from .conditioning import ConditioningConfig, ConditioningEncoder
+from .conditioning import ConditioningEncoder
+from .lopr_config import COND_INPUT_KEYS, CONDITIONED_VARIANTS, PREDICTION_FIELDS, LOPRConfig, parse_decode_option
+from .lopr_transformer import CausalTransformer, Dense, KVCache, TokenEmbedding, count_parameters, sinusoidal_encoding
 from .vaegan import TINY_FIELDS as _VAEGAN_TINY, VAEGAN, VAEGANConfig
 
+# LOPRConfig and the transformer are defined in lopr_config.py and lopr_transformer.py and re-exported:
+# ``from lopr_models.models.lopr import LOPRConfig`` is the public path.
 __all__ = ["LOPRConfig", "LOPR", "KVCache", "CausalTransformer", "TokenEmbedding", "Dense", "sinusoidal_encoding",
-           "count_parameters", "COND_INPUT_KEYS", "CONDITIONED_VARIANTS"]
-
-#: keys of ``conditioning`` dicts (``predict``, ``rollout``, ``forward_train``) read by the
-#: map / trajectory / camera conditioning (:mod:`lopr_models.models.conditioning`).
-COND_INPUT_KEYS = ("map", "trajectory", "pose", "camera", "cameras", "map_present", "trajectory_present",
-                   "cameras_present", "camera_present")
-
-
-@dataclass(frozen=True)
-class LOPRConfig:
-    """Architecture of LOPR (paper defaults). The latent shape comes from the nested VAE-GAN config."""
-
-    #: False: the deterministic variant (no ``s_t``, no prior / posterior networks).
-    stochastic: bool = True
-    #: training window: ``observed`` context frames + ``future`` predicted frames (10 Hz). A window
-    #: never exceeds ``observed + future`` frames at prediction time (see sliding windows).
-    observed: int = 5
-    future: int = 15
-    #: frames carried into the next window when extrapolating; 0: ``observed``.
-    extrapolation_context: int = 0
-    #: patches per side: ``k = patch_grid ** 2`` tokens per latent frame.
-    patch_grid: int = 2
-    d_model: int = 264
-    n_heads: int = 6
-    n_layers: int = 6              #: layers of the decoder P_theta
-    n_layers_prior: int = 6        #: layers of the learned prior Q_gamma
-    n_layers_posterior: int = 6    #: layers of the posterior Q_phi
-    d_ff: int = 1056
-    dropout: float = 0.1
-    #: size of ``s_t`` per patch token (``k * s_dim`` numbers per frame).
-    s_dim: int = 64
-    #: std = softplus(raw) + min_std for the prior and posterior Gaussians.
-    min_std: float = 1e-4
-    #: the decoder predicts ``z_t - z_{t-1}`` (head initialised to zero) instead of ``z_t``.
-    residual: bool = True
-    use_location: bool = True
-    use_augmentation: bool = True
-    num_locations: int = 12
-    num_augmentations: int = 16
-    #: frames per VAE-GAN decoder call at prediction time.
-    decode_batch: int = 64
-    #: the embedded VAE-GAN (encoder + decoder weights are part of the LOPR checkpoint).
-    vaegan: VAEGANConfig = field(default_factory=VAEGANConfig)
-    #: the frame LOPR forecasts in. ``none``: each frame's own ego frame (the paper). ``constant_velocity``
-    #: / ``planned``: the last observed ego frame (observed frames moved into it with their poses, so the
-    #: static world stands still), the forecast then moved to the future ego frames by constant velocity
-    #: or the planned trajectory (:mod:`lopr_models.ego_frame`; needs ``conditioning["pose"]``). Training
-    #: moves each whole window into its last observed frame with the true poses (``train.augment="online"``).
-    ego_frame: str = "none"
-    #: how forecast latents become frames. ``full``: each decoded on its own (the paper). ``residual``
-    #: (needs an ``ego_frame``): the last observed frame plus the decoded change since it,
-    #: ``clamp(x_last + D(z_t) - D(z_last), 0, 1)``. In the last observed ego frame the static world
-    #: stands still, so what the forecast leaves unchanged keeps the observed frame's sharpness and the
-    #: VAE-GAN's reconstruction error cancels; only what the model moves comes from the decoder. A
-    #: prediction-time choice: the training objective is the same (``lopr eval`` spec ``RUN::decode=residual``).
-    decode: str = "full"
-    #: with ``decode="residual"``: decoded changes smaller than this (in probability) are dropped, since
-    #: the VAE-GAN's reconstruction noise makes small changes everywhere; 0 keeps every change.
-    change_threshold: float = 0.0
-    #: at prediction time the prior's standard deviation is multiplied by this before ``s_t`` is
-    #: sampled (training is unaffected); above 1 the K samples spread further, which a best-of-K
-    #: score can reward. Spec ``RUN::temperature=TAU``.
-    sample_temperature: float = 1.0
-    #: map / planned trajectory / camera conditioning (:mod:`lopr_models.models.conditioning`);
-    #: None: off. A dict is converted; its missing ``d_model``, ``observed``, ``future`` and
-    #: ``ogm_embed_dim`` are taken from this config (``token_dim`` for the last).
-    conditioning: ConditioningConfig | None = None
-
-    def __post_init__(self):
-        if isinstance(self.vaegan, dict):
-            from ..registry import config_from_dict
-            object.__setattr__(self, "vaegan", config_from_dict(VAEGANConfig, self.vaegan))
-        if not isinstance(self.vaegan, VAEGANConfig):
-            raise TypeError(f"vaegan must be a VAEGANConfig, got {type(self.vaegan).__name__}")
-        for name in ("observed", "future", "patch_grid", "d_model", "n_heads", "n_layers", "d_ff", "s_dim",
-                     "decode_batch"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        if self.stochastic and (self.n_layers_prior < 1 or self.n_layers_posterior < 1):
-            raise ValueError("the stochastic model needs n_layers_prior >= 1 and n_layers_posterior >= 1")
-        if self.d_model % self.n_heads:
-            raise ValueError(f"d_model {self.d_model} must be divisible by n_heads {self.n_heads} "
-                             "(tokens are projected to d_model; e.g. 264 or 384 for 6 heads)")
-        if self.latent_size % self.patch_grid:
-            raise ValueError(f"the latent size {self.latent_size} must be divisible by patch_grid {self.patch_grid}")
-        ctx = self.context_frames
-        if not 1 <= ctx < self.max_frames:
-            raise ValueError(f"extrapolation_context {ctx} must be in 1..{self.max_frames - 1}")
-        if not 0 <= self.dropout < 1 or self.min_std <= 0:
-            raise ValueError("dropout must be in [0, 1) and min_std > 0")
-        if self.num_locations < 1 or self.num_augmentations < 1:
-            raise ValueError("num_locations and num_augmentations must be >= 1")
-        if self.ego_frame not in EGO_FRAMES:
-            raise ValueError(f"ego_frame must be one of {', '.join(EGO_FRAMES)}, got {self.ego_frame!r}")
-        if self.decode not in DECODES:
-            raise ValueError(f"decode must be one of {', '.join(DECODES)}, got {self.decode!r}")
-        if not 0 <= self.change_threshold < 1:
-            raise ValueError(f"change_threshold must be in [0, 1), got {self.change_threshold!r}")
-        if not 0 < self.sample_temperature <= 100:
-            raise ValueError(f"sample_temperature must be in (0, 100], got {self.sample_temperature!r}")
-        if self.decode == "residual" and self.ego_frame == "none":
-            raise ValueError("decode='residual' adds the decoded change to the last observed frame, which only "
-                             "stands still in the last observed ego frame: set ego_frame too")
-        c = self.conditioning
-        if isinstance(c, Mapping):
-            from ..registry import config_from_dict
-            c = {"d_model": self.d_model, "observed": self.observed, "future": self.future,
-                 "ogm_embed_dim": self.token_dim, **{k: v for k, v in c.items() if not str(k).startswith("_")}}
-            c = config_from_dict(ConditioningConfig, c)
-            object.__setattr__(self, "conditioning", c)
-        if c is not None:
-            if not isinstance(c, ConditioningConfig):
-                raise TypeError(f"conditioning must be a ConditioningConfig, a dict or None, got {type(c).__name__}")
-            bad = [f"{k} {getattr(c, k)} != {getattr(self, k)}" for k in ("d_model", "observed", "future")
-                   if getattr(c, k) != getattr(self, k)]
-            if bad:
-                raise ValueError("conditioning must match the model: " + ", ".join(bad))
-            if not c.modalities:
-                raise ValueError("conditioning switches every modality off; use conditioning=None")
-            if c.use_cameras and c.ogm_embed_dim != self.token_dim:
-                raise ValueError(f"conditioning.ogm_embed_dim {c.ogm_embed_dim} must be the token size "
-                                 f"{self.token_dim} (the camera module reads the latent patch tokens)")
-
-    @property
-    def latent_channels(self) -> int:
-        return self.vaegan.latent_channels
-
-    @property
-    def latent_size(self) -> int:
-        return self.vaegan.latent_size
-
-    @property
-    def latent_shape(self) -> tuple[int, int, int]:
-        return self.vaegan.latent_shape
-
-    @property
-    def num_patches(self) -> int:
-        return self.patch_grid ** 2
-
-    @property
-    def token_dim(self) -> int:
-        return self.latent_channels * (self.latent_size // self.patch_grid) ** 2
-
-    @property
-    def max_frames(self) -> int:
-        return self.observed + self.future
-
-    @property
-    def context_frames(self) -> int:
-        return self.extrapolation_context or self.observed
-
-    @property
-    def num_code_tokens(self) -> int:
-        """The location and augmentation tokens."""
-        return int(self.use_location) + int(self.use_augmentation)
-
-    @property
-    def num_cond_tokens(self) -> int:
-        """Every token of frame index -1: location, augmentation, then the map / trajectory /
-        camera tokens of ``conditioning``."""
-        return self.num_code_tokens + (self.conditioning.num_tokens if self.conditioning is not None else 0)
-
-    @property
-    def data_flags(self) -> dict[str, bool]:
-        """The dataset modalities the conditioning needs (``OGMSequenceDataset`` / ``LatentWindowDataset``
-        keyword arguments ``maps``, ``trajectory``, ``cameras``)."""
-        c = self.conditioning
-        return {"maps": bool(c and c.use_map), "trajectory": bool(c and c.use_trajectory) or self.ego_frame != "none",
-                "cameras": bool(c and c.use_cameras)}
-
-
-# --------------------------------------------------------------------------------------------------
-# Building blocks
-# --------------------------------------------------------------------------------------------------
-
-def sinusoidal_encoding(positions: Tensor, dim: int) -> Tensor:
-    """``(L,)`` positions -> ``(L, dim)`` sine / cosine encoding (Vaswani et al.): channel ``2i`` is
-    ``sin(p / 10000^(2i/dim))``, channel ``2i+1`` the cosine."""
-    half = (dim + 1) // 2
-    freq = torch.exp(torch.arange(half, device=positions.device, dtype=torch.float32)
-                     * (-math.log(10000.0) / max(half, 1)))
-    ang = positions.to(torch.float32)[:, None] * freq[None]
-    pe = torch.stack([ang.sin(), ang.cos()], dim=-1).flatten(1)
-    return pe[:, :dim]
-
-
-class Dense(nn.Module):
-    """``y = x W + b`` with the weight stored as ``(in, out)`` (the transpose of ``nn.Linear``'s), and
-    initialised like ``nn.Linear``. Same numbers as a Linear; the layout is for speed: on the CPU
-    MKL multiplies a few rows by an ``(in, out)`` matrix 2-2.5 x faster than by the transpose of an
-    ``(out, in)`` one (4 x 264 by 264 x 1056: 67 against 162 us with 2 threads), and single steps of
-    the cached roll-out are exactly such products."""
-
-    def __init__(self, d_in: int, d_out: int, bias: bool = True):
-        super().__init__()
-        w = torch.empty(d_out, d_in)
-        nn.init.kaiming_uniform_(w, a=math.sqrt(5))
-        self.weight = nn.Parameter(w.t().contiguous())
-        if bias:
-            bound = 1 / math.sqrt(d_in) if d_in > 0 else 0
-            self.bias = nn.Parameter(torch.empty(d_out).uniform_(-bound, bound))
-        else:
-            self.register_parameter("bias", None)
-        self.d_in, self.d_out = d_in, d_out
-
-    def forward(self, x: Tensor) -> Tensor:
-        lead = x.shape[:-1]
-        x2 = x.reshape(-1, self.d_in)
-        y = torch.addmm(self.bias, x2, self.weight) if self.bias is not None else x2 @ self.weight
-        return y.reshape(*lead, self.d_out)
-
-    def extra_repr(self) -> str:
-        return f"in={self.d_in}, out={self.d_out}, bias={self.bias is not None}"
-
-
-class KVCache:
-    """Keys and values of every layer of one :class:`CausalTransformer`, in buffers preallocated for
-    ``capacity`` tokens (filled up to ``len(cache)``), plus the frame index of every cached token
-    (a CPU tensor, for the block-causal mask). Without a capacity the buffers grow by concatenation."""
-
-    def __init__(self, capacity: int | None = None):
-        self.capacity = capacity
-        self.layers: list[list[Tensor]] = []      # per layer [keys, values], (N, heads, capacity, d_head)
-        self.frames: Tensor | None = None
-
-    def __len__(self) -> int:
-        return 0 if self.frames is None else int(self.frames.numel())
-
-
-class Attention(nn.Module):
-    def __init__(self, d: int, heads: int, dropout: float):
-        super().__init__()
-        self.heads, self.dropout = heads, dropout
-        self.qkv = Dense(d, 3 * d)
-        self.out = Dense(d, d)
-
-    def forward(self, x: Tensor, mask: Tensor | None, cache: KVCache | None = None, layer: int = 0,
-                past: int = 0) -> Tensor:
-        n, length, d = x.shape
-        q, k, v = self.qkv(x).view(n, length, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        if cache is not None:
-            if len(cache.layers) <= layer:            # first call: allocate (or start) this layer's buffers
-                if cache.capacity is not None and cache.capacity >= length:
-                    kb = k.new_empty((n, self.heads, cache.capacity, d // self.heads))
-                    vb = torch.empty_like(kb)
-                    cache.layers.append([kb, vb])
-                else:
-                    cache.layers.append([k[:, :, :0], v[:, :, :0]])
-            kb, vb = cache.layers[layer]
-            end = past + length
-            if cache.capacity is not None and end <= kb.shape[2]:
-                kb[:, :, past:end] = k
-                vb[:, :, past:end] = v
-                k, v = kb[:, :, :end], vb[:, :, :end]
-            else:                                     # no (or too small a) buffer: concatenate
-                k = torch.cat([kb[:, :, :past], k], dim=2)
-                v = torch.cat([vb[:, :, :past], v], dim=2)
-                cache.layers[layer] = [k, v]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        return self.out(y.transpose(1, 2).reshape(n, length, d))
-
-
-class Block(nn.Module):
-    """Pre-LayerNorm transformer block: x + attn(LN x), then x + MLP(LN x) (GELU)."""
-
-    def __init__(self, d: int, heads: int, d_ff: int, dropout: float):
-        super().__init__()
-        self.ln1 = nn.LayerNorm(d)
-        self.attn = Attention(d, heads, dropout)
-        self.ln2 = nn.LayerNorm(d)
-        self.mlp = nn.Sequential(Dense(d, d_ff), nn.GELU(), Dense(d_ff, d))
-        self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
-
-    def forward(self, x: Tensor, mask: Tensor | None, cache: KVCache | None = None, layer: int = 0,
-                past: int = 0) -> Tensor:
-        x = x + self.drop(self.attn(self.ln1(x), mask, cache, layer, past))
-        return x + self.drop(self.mlp(self.ln2(x)))
-
-
-class CausalTransformer(nn.Module):
-    """A stack of :class:`Block` s with a final LayerNorm; attention is block-causal over frames
-    (token ``i`` sees token ``j`` iff ``frame[j] <= frame[i]``; conditioning tokens have frame -1)."""
-
-    def __init__(self, d: int, heads: int, layers: int, d_ff: int, dropout: float):
-        super().__init__()
-        self.blocks = nn.ModuleList(Block(d, heads, d_ff, dropout) for _ in range(layers))
-        self.norm = nn.LayerNorm(d)
-
-    def forward(self, x: Tensor, frames: Tensor, cache: KVCache | None = None) -> Tensor:
-        """``x`` ``(N, L, d)`` new tokens with frame indices ``frames`` ``(L,)`` (a CPU tensor); with
-        ``cache`` they attend to the cached tokens too, and their keys / values are appended to it."""
-        past_frames = cache.frames if cache is not None else None
-        keys = frames if past_frames is None else torch.cat([past_frames, frames])
-        allowed = keys[None, :] <= frames[:, None]          # frame indices live on the CPU: no sync
-        mask = None if bool(allowed.all()) else allowed.to(x.device, non_blocking=True)
-        past = 0 if past_frames is None else int(past_frames.numel())
-        for i, blk in enumerate(self.blocks):
-            x = blk(x, mask, cache, i, past)
-        if cache is not None:
-            cache.frames = keys
-        return self.norm(x)
-
-
-class TokenEmbedding(nn.Module):
-    """Latent patch tokens -> ``d_model`` (linear + learned patch embedding + sinusoidal frame
-    encoding), and the conditioning tokens (linear maps of the one-hot codes + a type embedding;
-    with ``cfg.conditioning``, the shared conditioning encoder's tokens through this network's own
-    ``Dense(d, d)`` plus a learned per-token type embedding)."""
-
-    def __init__(self, cfg: LOPRConfig):
-        super().__init__()
-        d = cfg.d_model
-        self.d = d
-        self.proj = Dense(cfg.token_dim, d)
-        self.patch = nn.Parameter(torch.randn(cfg.num_patches, d) * 0.02)
-        self.use_location, self.use_augmentation = cfg.use_location, cfg.use_augmentation
-        self.cond_type = nn.Parameter(torch.randn(max(cfg.num_code_tokens, 1), d) * 0.02)
-        self.location = Dense(cfg.num_locations, d, bias=False) if cfg.use_location else None
-        self.augmentation = Dense(cfg.num_augmentations, d, bias=False) if cfg.use_augmentation else None
-        self.register_buffer("pe", sinusoidal_encoding(torch.arange(cfg.max_frames), d), persistent=False)
-        if cfg.conditioning is not None:           # created last: the unconditioned init is unchanged
-            self.cond_proj = Dense(d, d)
-            self.cond_embed = nn.Parameter(torch.randn(cfg.conditioning.num_tokens, d) * 0.02)
-        else:
-            self.cond_proj = self.cond_embed = None
-
-    def frames(self, tokens: Tensor, first_frame: int, extra: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``tokens`` ``(N, F, k, token_dim)`` of frames ``first_frame ..`` -> ``((N, F * k, d), frame
-        index of each token (F * k,))``; ``extra`` ``(N, F, k, d)`` is added before the encodings."""
-        n, f, k, _ = tokens.shape
-        h = self.proj(tokens)
-        if extra is not None:
-            h = h + extra
-        if first_frame + f > self.pe.shape[0]:
-            raise ValueError(f"frame index {first_frame + f - 1} is past the window of {self.pe.shape[0]} frames")
-        pe = self.pe[first_frame:first_frame + f].to(h.dtype)
-        h = h + self.patch[None, None] + pe[None, :, None]
-        idx = torch.arange(first_frame, first_frame + f).repeat_interleave(k)      # CPU
-        return h.reshape(n, f * k, self.d), idx
-
-    def cond(self, location: Tensor | None, augmentation: Tensor | None, n: int, device,
-             tokens: Tensor | None = None) -> tuple[Tensor, Tensor] | None:
-        """The frame -1 tokens: location, augmentation, then ``tokens`` ``(n, M, d)`` (the
-        conditioning encoder's output, projected by this network's ``cond_proj``)."""
-        toks = []
-        if self.location is not None:
-            toks.append(self.location(location))
-        if self.augmentation is not None:
-            toks.append(self.augmentation(augmentation))
-        parts = [torch.stack(toks, dim=1) + self.cond_type[None, :len(toks)]] if toks else []
-        if tokens is not None and self.cond_proj is not None:
-            parts.append(self.cond_proj(tokens.to(self.cond_embed.dtype)) + self.cond_embed[None])
-        if not parts:
-            return None
-        h = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
-        return h, torch.full((h.shape[1],), -1, dtype=torch.long)     # CPU, like the frame indices
-
-
-def count_parameters(module: nn.Module | None) -> int:
-    return 0 if module is None else int(sum(p.numel() for p in module.parameters()))
-
-
-# --------------------------------------------------------------------------------------------------
-# The model
-# --------------------------------------------------------------------------------------------------
-
-#: Registered conditioned variants: ``lopr_<modalities>`` with the modalities in token order (map,
-#: traj, cam); each is ``lopr`` with ``conditioning`` switching those on (paper-size encoders; a
-#: given config or a ``conditioning`` override replaces the variant's).
-CONDITIONED_VARIANTS: dict[str, dict[str, bool]] = {
-    "lopr_" + "_".join(tag for tag, on in zip(("map", "traj", "cam"), flags) if on):
-        {"use_map": flags[0], "use_trajectory": flags[1], "use_cameras": flags[2]}
-    for flags in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1), (1, 1, 1))
-}
-CONDITIONED_VARIANTS = {k: {m: bool(v) for m, v in d.items()} for k, d in CONDITIONED_VARIANTS.items()}
-
-
-def parse_decode_option(options: str) -> dict:
-    """``"decode=residual[&threshold=T]"`` or ``"decode=full"`` (a model spec's options) -> the
-    ``LOPRConfig`` fields they set; one-line errors."""
-    from ..spec_fields import option_fields
-
-    expected = "decode=residual[&threshold=T] or decode=full"
-    raw = option_fields(options, ("decode", "threshold"), expected)
-    if raw.get("decode") not in DECODES:
-        raise ValueError(f"model option {options!r}: expected {expected}")
-    fields: dict = {"decode": raw["decode"]}
-    if "threshold" in raw:
-        try:
-            fields["change_threshold"] = float(raw["threshold"])
-        except ValueError:
-            raise ValueError(f"model option {options!r}: expected {expected} (T a number)") from None
-    return fields
+           "count_parameters", "COND_INPUT_KEYS", "CONDITIONED_VARIANTS", "parse_decode_option"]
 
 
 def _register_variants(cls):
@@ -1001,18 +606,19 @@ class LOPR(Predictor):
             out = out.expand(b, num_samples, *out.shape[2:]).clone()
         return out.to(dev)
 
-    def with_temperature(self, temperature: float) -> "LOPR":
-        """This model (same weights) sampling the prior at ``temperature`` (``LOPRConfig.sample_temperature``)."""
+    def with_prediction(self, **fields) -> "LOPR":
+        """This model (same weights) predicting with other prediction-time settings: ``decode``,
+        ``change_threshold`` (``LOPRConfig.decode``) and ``sample_temperature``; a field the weights
+        depend on is refused. ``decode`` alone resets ``change_threshold`` to 0 (a threshold belongs
+        to the decode it was chosen with)."""
         from dataclasses import replace
 
-        self.config = replace(self.config, sample_temperature=temperature)
-        return self
-
-    def with_decode(self, decode: str, change_threshold: float = 0.0) -> "LOPR":
-        """This model (same weights) decoding its forecasts by ``decode`` (see ``LOPRConfig.decode``)."""
-        from dataclasses import replace
-
-        self.config = replace(self.config, decode=decode, change_threshold=change_threshold)
+        bad = sorted(set(fields) - set(PREDICTION_FIELDS))
+        if bad:
+            raise ValueError(f"with_prediction sets {', '.join(PREDICTION_FIELDS)}; {', '.join(bad)} change the model")
+        if "decode" in fields:
+            fields.setdefault("change_threshold", 0.0)
+        self.config = replace(self.config, **fields)
         return self
 
     # ------------------------------------------------------------------------------ ego frame
@@ -1023,11 +629,10 @@ class LOPR(Predictor):
         self.ego_geometry = grid_geometry(grid)
 
     def _window_pose(self, cond: dict) -> Tensor:
-        pose = cond.get("pose")
-        if pose is None:
-            raise ValueError(f"this LOPR forecasts in the last observed ego frame (ego_frame={self.config.ego_frame!r}) "
-                             "and needs conditioning['pose'] (OGMSequenceDataset(trajectory=True) gives it)")
-        return torch.as_tensor(pose, device=self.device)
+        from ..ego_frame import window_pose
+
+        return window_pose(cond, f"this LOPR forecasts in the last observed ego frame (ego_frame="
+                                 f"{self.config.ego_frame!r}) and", self.device)
 
     def to_ego_frame(self, frames: Tensor, pose: Tensor) -> Tensor:
         """``frames`` ``(B, T, H, W)`` seen from the last observed ego frame, given their poses in it
@@ -1038,9 +643,6 @@ class LOPR(Predictor):
 
     def _to_future_frames(self, out: Tensor, pose: Tensor, t_obs: int) -> Tensor:
         """Forecasts ``(B, K, F, H, W)`` in the last observed frame -> each in its future ego frame."""
-        from ..ego_frame import future_poses, warp_frames
+        from ..ego_frame import to_future_frames
 
-        b, k, f = out.shape[:3]
-        fut = future_poses(pose, t_obs, f, self.config.ego_frame)
-        fut = fut[:, None].expand(b, k, *fut.shape[1:]).reshape(b * k, *fut.shape[1:])
-        return warp_frames(out.reshape(b * k, *out.shape[2:]), fut, *self.ego_geometry).view(out.shape).to(out.dtype)
+        return to_future_frames(out, pose, t_obs, self.config.ego_frame, *self.ego_geometry)
