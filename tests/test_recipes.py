@@ -194,7 +194,8 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                                                      "ego_warp_baselines", "table2",
                                                                      "diffusion_decoder", "lopr_ego_frame",
                                                                      "lopr_residual", "lopr_residual_gate", "lopr_sample_spread",
-                                                                     "lopr_ego_modalities", "lopr_motion")])
+                                                                     "lopr_ego_modalities", "lopr_motion",
+                                                                     "lopr_motion_confirm")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
