@@ -10,7 +10,9 @@ A baseline is any registered :class:`~lopr_models.models.base.Predictor` with th
 
 with ``observed`` ``(B, T_O, H, W)`` and ``future`` ``(B, T_F, H, W)`` probabilities; ``step`` lets a
 model schedule its own curriculum (PredRNN v2's reverse scheduled sampling) and ``generator`` its
-draws, so a resumed run draws what an uninterrupted one would.
+draws, so a resumed run draws what an uninterrupted one would. A model with ``conditioning_keys``
+(``pose``, ``map``, ``trajectory``) is also given ``conditioning=``, those inputs of the same windows
+(batched as :class:`~lopr_models.data.OGMSequenceDataset` gives them, augmented with the L-OGMs).
 
 A config file is a JSON object with sections ``"model"`` (``"name"``: the registered model, plus
 fields of its config) and ``"train"`` (:class:`BaselineTrainConfig`); keys starting with ``_`` are
@@ -64,19 +66,37 @@ def trainable_baselines() -> list[str]:
     return [n for n in list_models() if callable(getattr(get_model_entry(n).model_cls, "training_losses", None))]
 
 
+#: the window inputs a trained baseline may take besides the L-OGMs (its ``conditioning_keys``)
+TRAINING_CONDITIONING = ("pose", "map", "trajectory")
+
+
+def training_conditioning(model) -> tuple[str, ...]:
+    """The conditioning inputs ``model`` trains on; a one-line error for one training cannot give."""
+    keys = tuple(getattr(model, "conditioning_keys", ()) or ())
+    bad = [k for k in keys if k not in TRAINING_CONDITIONING]
+    if bad:
+        raise ValueError(f"{type(model).__name__} conditions on {bad}: baseline training gives only "
+                         f"{', '.join(TRAINING_CONDITIONING)}")
+    return keys
+
+
 class WindowOGMBatches:
     """``fetch(items)``: the OGM windows ``(B, T_O + T_F, H, W)`` of ``[(index, epoch), ...]``, each with
-    the augmentation drawn for that epoch; picklable for DataLoader workers."""
+    the augmentation drawn for that epoch; with ``keys``, a dict of those windows (``"ogm"``) and of
+    the conditioning inputs ``keys``. Picklable for DataLoader workers."""
 
-    def __init__(self, dataset):
-        self.dataset = dataset
+    def __init__(self, dataset, keys: tuple[str, ...] = ()):
+        self.dataset, self.keys = dataset, tuple(keys)
 
-    def __call__(self, items: list[tuple[int, int]]) -> torch.Tensor:
+    def __call__(self, items: list[tuple[int, int]]):
         out = []
         for i, epoch in items:
             self.dataset.set_epoch(epoch)
-            out.append(self.dataset.get(int(i))["ogm"])
-        return torch.stack(out)
+            out.append(self.dataset.get(int(i)))
+        ogm = torch.stack([o["ogm"] for o in out])
+        if not self.keys:
+            return ogm
+        return {"ogm": ogm, **{k: torch.stack([o[k] for o in out]) for k in self.keys}}
 
 
 class WindowTask(TrainTask):
@@ -99,7 +119,7 @@ class WindowTask(TrainTask):
         return self._order(epoch)
 
     def fetcher(self):
-        return WindowOGMBatches(self.dataset)
+        return WindowOGMBatches(self.dataset, getattr(self, "conditioning_keys", ()))
 
 
 class BaselineTask(WindowTask):
@@ -109,13 +129,18 @@ class BaselineTask(WindowTask):
 
     def __init__(self, model, config: BaselineTrainConfig, dataset, rank: int = 0):
         self.model, self.config = model, config
+        self.conditioning_keys = training_conditioning(model)
         self.terms = tuple(t for t in getattr(model, "training_terms", ()) if t != "loss")
         self.csv_fields = ("total",) + self.terms + ("grad_norm",)
         self.progress_keys = ("total",) + self.terms[:2]
         self._windows(dataset, config.seed, rank)
 
-    def to_device(self, batch: torch.Tensor, step: int, micro: int, positions: np.ndarray) -> torch.Tensor:
-        return batch.to(self.model.device, torch.float32, non_blocking=True)
+    def to_device(self, batch, step: int, micro: int, positions: np.ndarray):
+        dev = self.model.device
+        if isinstance(batch, dict):          # a conditioned model's windows (WindowOGMBatches with keys)
+            return {k: v.to(dev, torch.float32 if k != "map" else v.dtype, non_blocking=True)
+                    for k, v in batch.items()}
+        return batch.to(dev, torch.float32, non_blocking=True)
 
     def optimizers(self) -> dict[str, OptimizerSpec]:
         return {"model": OptimizerSpec(list(self.model.parameters()), self.config.lr, clip=self.config.grad_clip)}
@@ -123,9 +148,13 @@ class BaselineTask(WindowTask):
     def phases(self, step: int) -> list[Phase]:
         return [Phase("", "model", lambda batch, ctx: self._loss(batch, step))]
 
-    def _loss(self, batch: torch.Tensor, step: int) -> dict:
+    def _loss(self, batch, step: int) -> dict:
         t_o = self.config.observed
-        terms = self.model.training_losses(batch[:, :t_o], batch[:, t_o:], step, self.draws)
+        if isinstance(batch, dict):
+            ogm, cond = batch["ogm"], {k: batch[k] for k in self.conditioning_keys}
+            terms = self.model.training_losses(ogm[:, :t_o], ogm[:, t_o:], step, self.draws, conditioning=cond)
+        else:
+            terms = self.model.training_losses(batch[:, :t_o], batch[:, t_o:], step, self.draws)
         if "loss" not in terms:
             raise RuntimeError(f"{type(self.model).__name__}.training_losses returned no 'loss' ({sorted(terms)})")
         return {"loss": terms["loss"], "total": terms["loss"], **{k: terms[k] for k in self.terms if k in terms}}
@@ -140,8 +169,11 @@ class BaselineTask(WindowTask):
         was = m.training
         m.eval()
         try:
-            ogm = self.dataset.get(0, augmentation=0)["ogm"]
-            pred = m.predict(ogm[None, :c.observed].to(m.device), c.future)[0, 0].float().cpu().numpy()
+            item = self.dataset.get(0, augmentation=0)
+            ogm = item["ogm"]
+            cond = {k: item[k][None].to(m.device) for k in self.conditioning_keys}
+            pred = m.predict(ogm[None, :c.observed].to(m.device), c.future,
+                             conditioning=cond)[0, 0].float().cpu().numpy()
         finally:
             m.train(was)
         obs = np.concatenate([ogm[:c.observed].numpy(),
@@ -168,12 +200,13 @@ def _read_config(config, model: str | None, model_config: Mapping | None, overri
     return name, fields, t_cfg
 
 
-def _dataset(t_cfg: BaselineTrainConfig, store: str, split, scenes):
+def _dataset(t_cfg: BaselineTrainConfig, store: str, split, scenes, keys: tuple[str, ...] = ()):
     from ..data import OGMSequenceDataset
 
     return OGMSequenceDataset(store, split=split, scenes=scenes, observed=t_cfg.observed, future=t_cfg.future,
                               rate_hz=t_cfg.rate_hz, window_step=t_cfg.window_step or None,
-                              augment=t_cfg.augment, seed=t_cfg.seed, location=False)
+                              augment=t_cfg.augment, seed=t_cfg.seed, location=False, maps="map" in keys,
+                              trajectory=bool({"pose", "trajectory"} & set(keys)))
 
 
 def train_baseline(model: str | None, data: str | os.PathLike, out: str | os.PathLike,
@@ -190,6 +223,7 @@ def train_baseline(model: str | None, data: str | os.PathLike, out: str | os.Pat
     (logged values of this session), ``model``, ``parameters``, ``world_size``."""
     from ..checkpoint import checkpoint_model_config, load_checkpoint
     from ..models import create_model
+    from ..models.base import use_grid
     from .device import resolve_device
 
     trainer = Trainer(out, resolve_device(device), progress=progress, log=log)
@@ -218,13 +252,14 @@ def train_baseline(model: str | None, data: str | os.PathLike, out: str | os.Pat
                                      "--out. Differences (checkpoint -> given): " + "; ".join(diffs))
             name, m_cfg = entry.name, saved
             t_cfg = apply_overrides(saved_t, overrides, named)
-        ds = _dataset(t_cfg, store, split, scenes)
         if state is None:
             seed_everything(t_cfg.seed)
             net = create_model(name, config=m_cfg, device=trainer.device).train()
         else:
             net = load_checkpoint(ckpt, device=trainer.device, weights="raw").train()
             trainer.note(f"resumed from {ckpt} at step {int(state['step'])}")
+        ds = _dataset(t_cfg, store, split, scenes, training_conditioning(net))
+        use_grid(net, ds.grid)                     # a model that moves cells takes the store's cell size
         if trainer.dist.rank > 0:
             torch.manual_seed(_rank_seed(t_cfg.seed, trainer.dist.rank, 0))
         task = BaselineTask(net, t_cfg, ds, rank=trainer.dist.rank)
