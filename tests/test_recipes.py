@@ -195,7 +195,7 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                                                      "diffusion_decoder", "lopr_ego_frame",
                                                                      "lopr_residual", "lopr_residual_gate", "lopr_sample_spread",
                                                                      "lopr_ego_modalities", "lopr_motion",
-                                                                     "lopr_motion_confirm")])
+                                                                     "lopr_motion_confirm", "lopr_map_fill")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -300,6 +300,7 @@ def test_a_failed_stage_is_said_at_once_and_no_stage_starts_after_it(tmp_path):
     assert json.loads((tmp_path / "out" / "slow" / "stage.json").read_text())["output"]["waited"] is True
 
 
+@pytest.mark.slow       # ~30 s: seven evaluations; the default suite keeps the cheaper issue-22 recipe runs
 def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synth_store, tmp_path):
     """The issue-22 third probe at its tiny size: an (untrained) ego-frame LOPR stands in for
     lopr_ego_frame's, decoded as a change with each threshold, paired with the warp."""
@@ -459,6 +460,31 @@ def test_the_motion_confirmation_tiny_pairs_the_ego_frame_loprs_with_their_warps
     assert ("lopr_ego_plan", "ego_warp_plan") in paired["eval_plan"]
     store = json.loads((out / "confirm_store" / "stage.json").read_text())["output"]
     assert "confirm_store" in str(store)
+
+
+@pytest.mark.slow       # ~20 s: two tiny inpainter trainings and two evaluations of six models
+def test_the_map_fill_recipe_tiny_fills_the_trajectory_only_lopr_blind_and_the_all_modality_one_from_the_map(
+        synth_store, tmp_path):
+    """lopr_map_fill.json at its tiny size, lopr_motion's ego-frame LOPRs given (untrained tiny ones): it
+    trains both inpainters on the store and pairs the filled rows."""
+    import torch
+    from lopr_models import create_model, load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    plan = save_checkpoint(create_model("lopr_tiny", ego_frame="planned"), tmp_path / "plan")
+    out = tmp_path / "map_fill"
+    run_recipe(REPO / "recipes" / "lopr_map_fill.json", out, size="tiny",
+               stores={"table2.store": synth_store, "lopr_ego_frame.lopr_ego_plan": plan,
+                       "lopr_ego_modalities.lopr_ego_all": plan, "lopr_ego_modalities.camera_store": synth_store,
+                       "lopr_ego_modalities.heldout_camera_store": synth_store}, jobs=0, say=lambda m: None)
+    fills = {n: load_checkpoint(json.loads((out / n / "stage.json").read_text())["output"])
+             for n in ("map_fill", "map_fill_blind")}
+    assert fills["map_fill"].config.use_map and not fills["map_fill_blind"].config.use_map
+    paired = {s: {(p["a"], p["b"]) for p in json.loads((out / s / "paired.json").read_text())}
+              for s in ("eval_map_fill", "eval_map_fill_heldout")}
+    assert paired["eval_map_fill"] == paired["eval_map_fill_heldout"]
+    assert {("all_fill_map", "plan_fill_blind"), ("plan_fill_map", "plan_fill_blind"),
+            ("warp_fill_map", "warp_fill_blind")} <= paired["eval_map_fill"]
 
 
 def test_from_a_run_finds_a_stage_that_names_another_recipes(tmp_path):
