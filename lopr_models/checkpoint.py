@@ -46,7 +46,7 @@ from .registry import ConfigError, ModelEntry, UnknownModelError, config_from_di
 __all__ = ["FORMAT", "FORMAT_VERSION", "CONFIG_FILE", "SAFETENSORS_FILE", "EMA_FILE", "TRAINING_STATE_FILE",
            "save_checkpoint", "load_checkpoint", "load_training_state", "read_checkpoint_config",
            "checkpoint_model_config", "resolve_checkpoint", "is_checkpoint", "load_model", "describe_model",
-           "split_option", "spec_options",
+           "split_option", "spec_option_chain",
            "CheckpointError", "CheckpointNotFound", "CheckpointModelUnknown", "CheckpointConfigInvalid",
            "CheckpointWeightsMismatch", "CheckpointUnsafe"]
 
@@ -418,14 +418,14 @@ def split_option(spec: str | os.PathLike) -> tuple[str, str] | None:
     return (base, options) if sep else None
 
 
-def spec_options(spec: str | os.PathLike) -> list[tuple[str, str]]:
+def spec_option_chain(spec: str | os.PathLike) -> list[tuple[str, str]]:
     """Every ``(BASE, OPTIONS)`` of a model spec, outermost first, through both specs of a fill
     (``"@a::decode=residual::temperature=3::fill=@b::ego=cv"`` -> the temperature, the decode, then the ego)."""
     from .models.ego_fill import split_fill_spec
 
     filled = split_fill_spec(str(spec))
     if filled:
-        return [o for part in filled for o in spec_options(part)]
+        return [o for part in filled for o in spec_option_chain(part)]
     out, rest = [], split_option(spec)
     while rest:
         out.append(rest)

@@ -129,11 +129,13 @@ def to_future_frames(forecast: Tensor, pose: Tensor, t_obs: int, motion: str, re
     return out.view(forecast.shape).to(forecast.dtype)
 
 
-def window_pose(conditioning, who: str, device) -> Tensor:
+def window_pose(conditioning, who: str, device, why: str = "") -> Tensor:
     """``conditioning["pose"]`` on ``device``: the window's ego poses in its last observed frame, which
-    ``who`` (the model, in words) needs; a one-line error when they are not given."""
+    ``who`` (the model, in words) needs, ``why`` (a clause, optional); a one-line error when they are
+    not given."""
     pose = (conditioning or {}).get("pose")
     if pose is None:
-        raise ValueError(f"{who} needs conditioning['pose'] (the window's ego poses in the last observed frame; "
-                         "OGMSequenceDataset(trajectory=True) gives them)")
+        reason = f" ({why})" if why else ""
+        raise ValueError(f"{who}{reason} needs conditioning['pose'] (the window's ego poses in the last observed "
+                         "frame; OGMSequenceDataset(trajectory=True) gives them)")
     return torch.as_tensor(pose, device=device)

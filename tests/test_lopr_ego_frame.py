@@ -138,12 +138,12 @@ def test_the_temperature_option_spreads_the_prior_samples_and_chains_after_the_d
 
 
 def test_spec_options_walks_every_option_of_a_spec_outermost_first():
-    from lopr_models.checkpoint import spec_options
+    from lopr_models.checkpoint import spec_option_chain
 
-    assert spec_options("runs/a") == []
-    assert spec_options("@a::decode=residual&threshold=0.4::temperature=5") == [
+    assert spec_option_chain("runs/a") == []
+    assert spec_option_chain("@a::decode=residual&threshold=0.4::temperature=5") == [
         ("@a::decode=residual&threshold=0.4", "temperature=5"), ("@a", "decode=residual&threshold=0.4")]
-    assert spec_options("@a::temperature=3::fill=@b::ego=cv") == [("@a", "temperature=3"), ("@b", "ego=cv")]
+    assert spec_option_chain("@a::temperature=3::fill=@b::ego=cv") == [("@a", "temperature=3"), ("@b", "ego=cv")]
 
 
 def test_fill_takes_the_cells_entering_the_grid_from_the_second_model_and_the_rest_from_the_first():

@@ -326,14 +326,14 @@ def test_the_gate_recipe_tiny_scores_each_change_threshold_against_the_warp(synt
 def test_every_model_option_in_a_recipe_parses():
     """The options of every model spec in every recipe (``@stage::decode=...::temperature=3``) are
     ones the spec table knows, with valid values: a typo fails here, not an hour into a run."""
-    from lopr_models.checkpoint import spec_options
+    from lopr_models.checkpoint import spec_option_chain
     from lopr_models.spec_options import spec_option
 
     seen = set()
     for p in RECIPES:
         for st in load_recipe(p)["stages"].values():
             for spec in (st.get("models") or {}).values() if st["kind"] == "evaluate" else ():
-                for base, opts in spec_options(spec):
+                for base, opts in spec_option_chain(spec):
                     if "diffusion=" in opts:           # needs the trained decoder's file
                         continue
                     spec_option(spec, opts).parse(opts)

@@ -246,10 +246,27 @@ def _render_gif(gif_dir: Path, label: str, batch: dict, b: int, obs, target, pre
     return str(f)
 
 
-def _score_horizon(ds, idx: np.ndarray, loaded, results, h: int, observed: int, batch_size: int, workers: int,
-                   device: str, seed: int, tracker, speed: _SpeedWindow, gif_dir: Path | None, gifs: int,
-                   say) -> list[_Acc]:
-    """Every model's forecasts of the windows ``idx`` of ``ds``, scored; resumes from and saves to ``tracker``."""
+@dataclass
+class _EvalRun:
+    """What every horizon of one evaluation shares: the settings, the progress file, the timed window."""
+
+    observed: int
+    batch_size: int
+    workers: int
+    device: Any
+    seed: int
+    tracker: Any            #: EvalProgress, or None without ``out``
+    speed: _SpeedWindow
+    gif_dir: Path | None
+    gifs: int
+    say: Any
+
+
+def _score_horizon(run: _EvalRun, ds, idx: np.ndarray, loaded, results, h: int) -> list[_Acc]:
+    """Every model's forecasts of the windows ``idx`` of ``ds``, scored; resumes from and saves to ``run.tracker``."""
+    observed, device, tracker, speed, gif_dir, say = (run.observed, run.device, run.tracker, run.speed, run.gif_dir,
+                                                      run.say)
+    gifs, seed, batch_size, workers = run.gifs, run.seed, run.batch_size, run.workers
     gif_at = set(_evenly_spaced(len(idx), min(gifs, len(idx))).tolist()) if gif_dir is not None else set()
     accs, pos = [_Acc() for _ in loaded], 0
     gens = [torch.Generator(device=device).manual_seed(seed) for _ in loaded]
@@ -347,6 +364,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         max_sequences=max_sequences, batch_size=batch_size, seed=seed, device=str(device), gifs=gifs,
         models=[(label, model_digest(model)) for label, _, model in loaded]))
     speed, ds = _SpeedWindow(), None
+    run = _EvalRun(observed, batch_size, workers, device, seed, tracker, speed, gif_dir, gifs, say)
     for h in horizons:
         try:
             hds = OGMSequenceDataset(store, split=split, split_kind=split_kind, observed=observed, future=int(h),
@@ -364,8 +382,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         ds = hds
         idx = _evenly_spaced(len(ds), max_sequences)
         say(f"{observed}->{h}: {len(idx)} of {len(ds)} windows from {len(ds.scene_info)} scenes")
-        accs = _score_horizon(ds, idx, loaded, results, int(h), observed, batch_size, workers, device, seed,
-                              tracker, speed, gif_dir, gifs, say)
+        accs = _score_horizon(run, ds, idx, loaded, results, int(h))
         for a, r in zip(accs, results):
             r.horizons[int(h)] = hm = a.metrics(h, observed, r.samples)
             say(f"  {r.name}: IS {observed}->{h} {hm.is_mean:.3f} ± {hm.is_sem:.3f} over {hm.n_sequences}")

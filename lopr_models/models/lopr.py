@@ -631,8 +631,8 @@ class LOPR(Predictor):
     def _window_pose(self, cond: dict) -> Tensor:
         from ..ego_frame import window_pose
 
-        return window_pose(cond, f"this LOPR forecasts in the last observed ego frame (ego_frame="
-                                 f"{self.config.ego_frame!r}) and", self.device)
+        return window_pose(cond, f"a LOPR with ego_frame={self.config.ego_frame!r}", self.device,
+                           why="it forecasts in the last observed ego frame")
 
     def to_ego_frame(self, frames: Tensor, pose: Tensor) -> Tensor:
         """``frames`` ``(B, T, H, W)`` seen from the last observed ego frame, given their poses in it

@@ -122,8 +122,8 @@ class MapFill(OnStoreGrid, Predictor):
 
     def _moved_last(self, observed: Tensor, conditioning: dict, horizon: int) -> tuple[Tensor, Tensor]:
         """The last observed frame moved to each future frame ``(B, F, H, W)`` and the cells it covers."""
-        who = f"{self.registry_name or 'map_fill'} (the cells entering the grid, filled from the map)"
-        pose = window_pose(conditioning, who, observed.device)
+        pose = window_pose(conditioning, self.registry_name or "map_fill", observed.device,
+                           why="it fills the cells that enter the grid along the planned trajectory")
         future = future_poses(pose, observed.shape[1], horizon, "planned")
         cfg, b, f = self.config, observed.shape[0], horizon
         last = observed[:, -1:].expand(b, f, *observed.shape[-2:])

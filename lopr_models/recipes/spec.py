@@ -117,18 +117,25 @@ def expand(recipe: dict, reuse: Mapping[str, str]) -> dict[str, dict]:
     return stages
 
 
+def follow_recipe_stage(recipe: dict, stage: str) -> tuple[str | None, str, dict]:
+    """Where ``stage`` of ``recipe`` is defined, following ``recipe_stage`` entries into the recipes
+    they name: ``(the defining recipe's name, None for recipe itself; the stage's name there; its
+    definition)``. ``lopr_motion``'s ``lopr_ego_cv`` is ``("lopr_ego_frame", "lopr_ego_cv", {...})``."""
+    owner, st = None, recipe["stages"].get(stage)
+    while st is not None and st["kind"] == "recipe_stage":
+        owner, stage = st["recipe"], st["stage"]
+        st = load_recipe(Path(recipe["_path"]).parent / f"{owner}.json", recipe.get("_size", "full"))["stages"].get(stage)
+    if st is None:
+        raise RecipeError(f"recipe {owner or recipe.get('name', '?')!r} has no stage {stage!r}")
+    return owner, stage, st
+
+
 def _stage_folder(recipe: dict, stage: str) -> str:
     """The folder of ``stage`` in a finished run of ``recipe``: its own, or for a stage that names
     another recipe's (``recipe_stage``) the folder of the stage it stands for (``lopr_motion``'s
     ``lopr_ego_cv`` lives in ``lopr_ego_frame.lopr_ego_cv``)."""
-    st = recipe["stages"].get(stage)
-    if st is None:
-        raise RecipeError(f"recipe {recipe.get('name', '?')!r} has no stage {stage!r}")
-    if st["kind"] != "recipe_stage":
-        return stage
-    other = load_recipe(Path(recipe["_path"]).parent / f"{st['recipe']}.json", recipe["_size"])
-    inner = _stage_folder(other, st["stage"])
-    return inner if "." in inner else f"{st['recipe']}.{inner}"
+    owner, name, _ = follow_recipe_stage(recipe, stage)
+    return name if owner is None else f"{owner}.{name}"
 
 
 def _canonical(name: str, prefix: str) -> str:

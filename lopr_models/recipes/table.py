@@ -18,7 +18,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from .spec import load_recipe, string_refs
+from .spec import follow_recipe_stage, string_refs
 
 __all__ = ["model_table_rows", "write_model_table"]
 
@@ -49,12 +49,10 @@ def _training(stage: dict | None, info: dict | None) -> dict:
 
 def _stage_def(recipe: dict, name: str | None) -> dict:
     """A stage's definition, following ``recipe_stage`` entries into the recipes they name (a model
-    taken from another recipe's run keeps its training budget in the table)."""
-    st = recipe["stages"].get(name, {}) if name else {}
-    while st.get("kind") == "recipe_stage":
-        other = load_recipe(Path(recipe["_path"]).parent / f"{st['recipe']}.json", recipe.get("_size", "full"))
-        st = other["stages"].get(st["stage"], {})
-    return st
+    taken from another recipe's run keeps its training budget in the table); ``{}`` for none."""
+    if not name or name not in recipe["stages"]:
+        return {}
+    return follow_recipe_stage(recipe, name)[2]
 
 
 def _paired(paired: list[dict], a: str, b: str, horizon: int) -> dict | None:
