@@ -130,10 +130,31 @@ def test_paired_difference_compares_window_by_window(synth_store):
     diff = np.array(a.is_per_sequence) - np.array(b.is_per_sequence)
     assert d["n"] == 4 and d["mean"] == pytest.approx(a.is_mean - b.is_mean)
     assert d["sem"] == pytest.approx(diff.std(ddof=1) / 2) and d["wins"] == int((diff < 0).sum())
-    assert paired_difference(b, b) == {"mean": 0.0, "sem": 0.0, "wins": 0, "n": 4}
+    from lopr_models.evaluation.harness import clustered_sem
+
+    scenes = a.scene_per_sequence
+    assert len(scenes) == 4 and scenes == b.scene_per_sequence and all(isinstance(v, str) for v in scenes)
+    assert d["n_scenes"] == len(set(scenes))
+    assert d["sem_scene"] == pytest.approx(clustered_sem(diff, scenes), nan_ok=True)
+    same = paired_difference(b, b)
+    assert (same["mean"], same["sem"], same["wins"], same["n"]) == (0.0, 0.0, 0, 4)
     short = res[0].horizons[15].__class__(15, 5, is_per_sequence=[1.0])
     with pytest.raises(ValueError, match="same windows"):
         paired_difference(a, short)
+
+
+def test_the_scene_clustered_standard_error():
+    """One window per scene gives the plain standard error; two identical windows per scene give the
+    plain standard error of one window per scene (the copies add no information), not a smaller one."""
+    from lopr_models.evaluation.harness import clustered_sem
+
+    x = np.array([1.0, -2.0, 0.5, 3.0, -1.0])
+    plain = x.std(ddof=1) / np.sqrt(x.size)
+    assert clustered_sem(x, list("abcde")) == pytest.approx(plain)
+    twice = np.repeat(x, 2)
+    assert twice.std(ddof=1) / np.sqrt(twice.size) < 0.8 * plain
+    assert clustered_sem(twice, np.repeat(list("abcde"), 2)) == pytest.approx(plain)
+    assert np.isnan(clustered_sem(x, ["a"] * 5))
 
 
 def test_stochastic_best_of_k(synth_store, tmp_path):

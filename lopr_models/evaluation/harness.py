@@ -80,6 +80,9 @@ class HorizonMetrics:
     #: for every model of one ``evaluate`` call, so two models can be compared window by window
     #: (:func:`paired_difference`).
     is_per_sequence: list = field(default_factory=list)
+    #: the scene of each of those windows: windows of one scene are correlated, and
+    #: :func:`paired_difference` also gives the standard error that treats scenes as the units
+    scene_per_sequence: list = field(default_factory=list)
     note: str = ""                                       #: why the horizon has no result
 
     @property
@@ -161,14 +164,40 @@ def _summary(values: list) -> tuple[float, float]:
 
 def paired_difference(a: HorizonMetrics, b: HorizonMetrics) -> dict:
     """IS of ``a`` minus IS of ``b`` window by window (both from one :func:`evaluate` call, so the
-    same windows in the same order): ``mean``, ``sem`` (standard error of the mean difference),
-    ``wins`` (windows where ``a`` is lower, i.e. better) and ``n``. Negative ``mean``: ``a`` is better."""
+    same windows in the same order): ``mean``, ``sem`` (standard error of the mean difference, the
+    windows taken as independent), ``wins`` (windows where ``a`` is lower, i.e. better) and ``n``.
+    Negative ``mean``: ``a`` is better. When the windows' scenes are known, also ``sem_scene``
+    (:func:`clustered_sem`, scenes as the units) and ``n_scenes``."""
     x, y = np.asarray(a.is_per_sequence, np.float64), np.asarray(b.is_per_sequence, np.float64)
     if x.shape != y.shape or x.size == 0:
         raise ValueError(f"need per-window IS of the same windows, got {x.size} and {y.size} values")
     d = x - y
     mean, sem = M.summarize(d)
-    return {"mean": float(mean), "sem": float(sem), "wins": int((d < 0).sum()), "n": int(d.size)}
+    out = {"mean": float(mean), "sem": float(sem), "wins": int((d < 0).sum()), "n": int(d.size)}
+    scenes = a.scene_per_sequence
+    if len(scenes) == d.size and list(scenes) == list(b.scene_per_sequence):
+        out["sem_scene"], out["n_scenes"] = clustered_sem(d, scenes), len(set(scenes))
+    return out
+
+
+def clustered_sem(values: np.ndarray, clusters: Sequence) -> float:
+    """The standard error of ``values.mean()`` with ``clusters`` (one label per value) as the
+    independent units: ``sqrt(G / (G - 1) * sum_g S_g^2) / n``, ``S_g`` the sum of cluster ``g``'s
+    deviations from the mean (the cluster-robust, CR1 estimator). With one value per cluster it is
+    the plain standard error; NaN with fewer than two clusters."""
+    v = np.asarray(values, np.float64)
+    labels = np.unique(np.asarray([str(c) for c in clusters]), return_inverse=True)[1]
+    g = int(labels.max()) + 1 if v.size else 0
+    if g < 2:
+        return math.nan
+    sums = np.bincount(labels, weights=v - v.mean(), minlength=g)
+    return float(math.sqrt(g / (g - 1) * float((sums ** 2).sum())) / v.size)
+
+
+def _scene_label(ds, index: int) -> str:
+    """The scene of window ``index`` (with its store's index when the dataset reads several stores)."""
+    w = ds.windows[index]
+    return w.scene if len(ds.stores) == 1 else f"{w.store}/{w.scene}"
 
 
 def _consecutive_is(frames: np.ndarray, threads: int) -> np.ndarray:
@@ -383,8 +412,10 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         idx = _evenly_spaced(len(ds), max_sequences)
         say(f"{observed}->{h}: {len(idx)} of {len(ds)} windows from {len(ds.scene_info)} scenes")
         accs = _score_horizon(run, ds, idx, loaded, results, int(h))
+        scenes = [_scene_label(ds, int(i)) for i in idx]
         for a, r in zip(accs, results):
             r.horizons[int(h)] = hm = a.metrics(h, observed, r.samples)
+            hm.scene_per_sequence = list(scenes)
             say(f"  {r.name}: IS {observed}->{h} {hm.is_mean:.3f} ± {hm.is_sem:.3f} over {hm.n_sequences}")
     if ds is None:                    # every horizon skipped: no table of n/a with exit 0
         if tracker is not None:

@@ -86,10 +86,15 @@ def write_report(recipe: dict, summary: dict, out: Path) -> None:
         res = stages[name]["output"]
         lines += [f"## {name}", "", Path(res["results"]).read_text().split("\n", 2)[2].strip(), ""]
         if res["paired"]:
-            lines += ["Paired differences (window by window; negative: the first model is better):", "",
-                      "| model | minus | horizon | mean | sem | windows better | n |", "|---|---|---:|---:|---:|---:|---:|"]
+            by_scene = all("sem_scene" in p for p in res["paired"])
+            lines += ["Paired differences (window by window; negative: the first model is better"
+                      + ("; sem (scenes): the standard error with scenes as the units" if by_scene else "") + "):", "",
+                      "| model | minus | horizon | mean | sem | " + ("sem (scenes) | scenes | " if by_scene else "")
+                      + "windows better | n |", "|---|---|---:|---:|---:|" + ("---:|---:|" if by_scene else "")
+                      + "---:|---:|"]
             for p in res["paired"]:
-                lines.append(f"| {p['a']} | {p['b']} | {p['horizon']} | {p['mean']:+.2f} | {p['sem']:.2f} | "
+                scene = f"{p['sem_scene']:.2f} | {p['n_scenes']} | " if by_scene else ""
+                lines.append(f"| {p['a']} | {p['b']} | {p['horizon']} | {p['mean']:+.2f} | {p['sem']:.2f} | {scene}"
                              f"{p['wins']} | {p['n']} |")
                 rows.append({"evaluation": name, "kind": "paired", "model": p["a"], "reference": p["b"],
                              "horizon": p["horizon"], "mean": p["mean"], "sem": p["sem"], "wins": p["wins"], "n": p["n"]})
