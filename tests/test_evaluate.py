@@ -278,3 +278,28 @@ def test_an_interrupted_evaluation_resumes_after_its_last_batch(synth_store, tmp
     said = []
     evaluate(synth_store, "train", [("noisy", noisy)], out=tmp_path / "c", progress=said.append, **{**kw, "samples": 2})
     assert not any("resuming" in m for m in said)
+
+
+def test_scene_errors_are_rebuilt_for_an_evaluation_written_before_scenes_were_recorded(synth_store, tmp_path):
+    """A results.json without the windows' scenes (written by an older harness): the report recovers
+    them from the store, since the harness scores evenly spaced windows, and gets the same error."""
+    import json
+
+    from lopr_models.recipes.scenes import with_scene_errors
+
+    res = evaluate(synth_store, None, [("ff", "fixed_frame"), ("noisy", _Noisy(_NoisyConfig()))], horizons=(5,),
+                   samples=2, max_sequences=6, speed_runs=1)
+    write_results(res, tmp_path, (5,), meta={"store": str(synth_store), "split": "all"})
+    new = {"a": "noisy", "b": "ff", "horizon": 5, **paired_difference(res[1].horizons[5], res[0].horizons[5])}
+    assert new["n_scenes"] == 2 and new["sem_scene"] == new["sem_scene"]
+    path = tmp_path / "results.json"
+    data = json.loads(path.read_text())
+    for r in data["results"]:
+        del r["horizons"]["5"]["scene_per_sequence"]
+    path.write_text(json.dumps(data))
+    old = [{k: v for k, v in new.items() if k not in ("sem_scene", "n_scenes")}]
+    again = with_scene_errors(old, tmp_path, {})
+    assert again[0]["n_scenes"] == 2 and again[0]["sem_scene"] == pytest.approx(new["sem_scene"])
+    data["meta"]["store"] = str(tmp_path / "gone.zarr")               # the store is gone: nothing is invented
+    path.write_text(json.dumps(data))
+    assert with_scene_errors(old, tmp_path, {}) == old

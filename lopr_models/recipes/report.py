@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from .scenes import with_scene_errors
+
 __all__ = ["write_report"]
 
 
@@ -85,19 +87,21 @@ def write_report(recipe: dict, summary: dict, out: Path) -> None:
             continue
         res = stages[name]["output"]
         lines += [f"## {name}", "", Path(res["results"]).read_text().split("\n", 2)[2].strip(), ""]
-        if res["paired"]:
-            by_scene = all("sem_scene" in p for p in res["paired"])
+        paired = with_scene_errors(res["paired"], Path(res["results"]).parent, recipe["stages"].get(name, {}))
+        if paired:
+            by_scene = all("sem_scene" in p for p in paired)
             lines += ["Paired differences (window by window; negative: the first model is better"
                       + ("; sem (scenes): the standard error with scenes as the units" if by_scene else "") + "):", "",
                       "| model | minus | horizon | mean | sem | " + ("sem (scenes) | scenes | " if by_scene else "")
                       + "windows better | n |", "|---|---|---:|---:|---:|" + ("---:|---:|" if by_scene else "")
                       + "---:|---:|"]
-            for p in res["paired"]:
+            for p in paired:
                 scene = f"{p['sem_scene']:.2f} | {p['n_scenes']} | " if by_scene else ""
                 lines.append(f"| {p['a']} | {p['b']} | {p['horizon']} | {p['mean']:+.2f} | {p['sem']:.2f} | {scene}"
                              f"{p['wins']} | {p['n']} |")
                 rows.append({"evaluation": name, "kind": "paired", "model": p["a"], "reference": p["b"],
-                             "horizon": p["horizon"], "mean": p["mean"], "sem": p["sem"], "wins": p["wins"], "n": p["n"]})
+                             "horizon": p["horizon"], "mean": p["mean"], "sem": p["sem"], "wins": p["wins"], "n": p["n"],
+                             "sem_scene": p.get("sem_scene", ""), "n_scenes": p.get("n_scenes", "")})
             lines.append("")
         for lab, hs in res["table"].items():
             for h, v in hs.items():
@@ -124,6 +128,6 @@ def write_report(recipe: dict, summary: dict, out: Path) -> None:
     (out / "results.md").write_text("\n".join(lines) + "\n")
     with open(out / "results.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["evaluation", "kind", "model", "reference", "horizon", "mean", "sem",
-                                           "wins", "n"])
+                                           "wins", "n", "sem_scene", "n_scenes"], restval="")
         w.writeheader()
         w.writerows(rows)
