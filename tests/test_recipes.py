@@ -195,7 +195,8 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                                                      "diffusion_decoder", "lopr_ego_frame",
                                                                      "lopr_residual", "lopr_residual_gate", "lopr_sample_spread",
                                                                      "lopr_ego_modalities", "lopr_motion",
-                                                                     "lopr_motion_confirm", "lopr_map_fill")])
+                                                                     "lopr_motion_confirm", "lopr_map_fill",
+                                                                     "lopr_map_fill_confirm")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -485,6 +486,27 @@ def test_the_map_fill_recipe_tiny_fills_the_trajectory_only_lopr_blind_and_the_a
     assert paired["eval_map_fill"] == paired["eval_map_fill_heldout"]
     assert {("all_fill_map", "plan_fill_blind"), ("plan_fill_map", "plan_fill_blind"),
             ("warp_fill_map", "warp_fill_blind")} <= paired["eval_map_fill"]
+
+
+@pytest.mark.slow       # ~15 s: two evaluations of five models
+def test_the_map_fill_confirmation_tiny_pairs_the_two_fills_on_the_fresh_seed(synth_store, tmp_path):
+    """lopr_map_fill_confirm.json at its tiny size: untrained tiny inpainters and LOPR given, the test
+    store standing in for seed 13's."""
+    import torch
+    from lopr_models import create_model, save_checkpoint
+
+    torch.manual_seed(0)
+    given = {"lopr_ego_frame.lopr_ego_plan": save_checkpoint(create_model("lopr_tiny", ego_frame="planned"),
+                                                             tmp_path / "plan"),
+             "lopr_map_fill.map_fill": save_checkpoint(create_model("map_fill_tiny"), tmp_path / "fill"),
+             "lopr_map_fill.map_fill_blind": save_checkpoint(create_model("map_fill_blind_tiny"), tmp_path / "blind"),
+             "lopr_motion_confirm.confirm_store": synth_store}
+    out = tmp_path / "map_fill_confirm"
+    run_recipe(REPO / "recipes" / "lopr_map_fill_confirm.json", out, size="tiny", stores=given, jobs=0,
+               say=lambda m: None)
+    paired = {(p["a"], p["b"]) for s in ("eval_15", "eval_30") for p in json.loads((out / s / "paired.json").read_text())}
+    assert {("plan_fill_map", "plan_fill_blind"), ("warp_fill_map", "warp_fill_blind")} <= paired
+    assert all("sem_scene" in p for p in json.loads((out / "eval_15" / "paired.json").read_text()))
 
 
 def test_from_a_run_finds_a_stage_that_names_another_recipes(tmp_path):
