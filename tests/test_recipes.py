@@ -500,12 +500,14 @@ def test_the_map_fill_confirmation_tiny_pairs_the_two_fills_on_the_fresh_seed(sy
                                                              tmp_path / "plan"),
              "lopr_map_fill.map_fill": save_checkpoint(create_model("map_fill_tiny"), tmp_path / "fill"),
              "lopr_map_fill.map_fill_blind": save_checkpoint(create_model("map_fill_blind_tiny"), tmp_path / "blind"),
+             "table2.lopr": save_checkpoint(create_model("lopr_tiny"), tmp_path / "lopr"),
              "lopr_motion_confirm.confirm_store": synth_store}
     out = tmp_path / "map_fill_confirm"
     run_recipe(REPO / "recipes" / "lopr_map_fill_confirm.json", out, size="tiny", stores=given, jobs=0,
                say=lambda m: None)
     paired = {(p["a"], p["b"]) for s in ("eval_15", "eval_30") for p in json.loads((out / s / "paired.json").read_text())}
-    assert {("plan_fill_map", "plan_fill_blind"), ("warp_fill_map", "warp_fill_blind")} <= paired
+    assert {("plan_fill_map", "plan_fill_blind"), ("warp_fill_map", "warp_fill_blind"),
+            ("warp_fill_blind", "warp_fill_lopr")} <= paired
     assert all("sem_scene" in p for p in json.loads((out / "eval_15" / "paired.json").read_text()))
 
 
