@@ -114,3 +114,23 @@ def test_map_fill_trains_through_the_engine_and_fills_an_ego_frame_forecast(synt
     warp, filled = evaluate(synth_store, None, ["ego_warp_plan", f"ego_warp_plan::fill={tmp_path / 'fill'}"],
                             horizons=(5,), samples=1, max_sequences=2, batch_size=2, speed_runs=1)
     assert filled.horizons[5].n_sequences == 2 and math.isfinite(filled.horizons[5].is_mean)
+
+
+def test_a_map_fill_run_on_a_coarser_store_takes_its_grid_and_resumes(synth_nuscenes, tmp_path):
+    """The inpainter moves cells by the store's cell size (0.5 m here), and a resumed run is not told
+    that its config changed because the store's geometry is in the checkpoint."""
+    from ogmkit.build import BuildConfig, build_store
+    from ogmkit.sources.base import SourceSpec
+
+    from lopr_models import load_checkpoint
+    from lopr_models.training.baselines import train_baseline
+
+    store = tmp_path / "coarse.zarr"
+    build_store(SourceSpec("nuscenes", str(synth_nuscenes), "v1.0-synth"), store,
+                BuildConfig(resolution_m=0.5, cameras=False))
+    kw = dict(progress=False, train_overrides=dict(batch_size=2, num_workers=0, log_every=1, checkpoint_every=2,
+                                                   image_every=0, tensorboard=False, future=5, window_step=40))
+    first = train_baseline("map_fill_tiny", store, tmp_path / "run", steps=4, stop_after=2, **kw)
+    assert load_checkpoint(first["checkpoint"]).config.resolution_m == 0.5
+    again = train_baseline("map_fill_tiny", store, tmp_path / "run", steps=4, **kw)
+    assert again["step"] == 4

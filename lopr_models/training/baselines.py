@@ -200,6 +200,15 @@ def _read_config(config, model: str | None, model_config: Mapping | None, overri
     return name, fields, t_cfg
 
 
+#: config fields a model takes from the store it reads (``use_grid``), not from its config file
+GRID_FIELDS = ("resolution_m", "ego_offset_m")
+
+
+def _trained_fields(cfg) -> dict:
+    """A model config as a resumed run compares it: without the grid geometry, which the store gives."""
+    return {k: v for k, v in config_to_dict(cfg).items() if k not in GRID_FIELDS}
+
+
 def _dataset(t_cfg: BaselineTrainConfig, store: str, split, scenes, keys: tuple[str, ...] = ()):
     from ..data import OGMSequenceDataset
 
@@ -243,7 +252,7 @@ def train_baseline(model: str | None, data: str | os.PathLike, out: str | os.Pat
             saved_t = state_config(BaselineTrainConfig, state, "train_config", ckpt)
             diffs = [] if name is None else (
                 ([f"model: {entry.name} -> {name}"] if entry.name != name else [])
-                + config_diff(config_to_dict(saved), config_to_dict(get_model_entry(name).make_config(**fields)),
+                + config_diff(_trained_fields(saved), _trained_fields(get_model_entry(name).make_config(**fields)),
                               "model.")
                 + (resume_diff(saved_t, t_cfg) if config is not None else []))
             if diffs:
