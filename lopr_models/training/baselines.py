@@ -21,7 +21,6 @@ comments. Windows come from :class:`~lopr_models.data.OGMSequenceDataset` (augme
 """
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..registry import ConfigError, check_config, config_to_dict, get_model_entry
+from ..registry import check_config, config_to_dict, get_model_entry
 from .config import ConfigMismatch, EngineConfig, apply_overrides, config_diff, read_config_file, resume_diff, \
     section, state_config
 from .config import train_config as build_train_config
