@@ -85,6 +85,7 @@ def test_ego_warp_recipe_tiny_reuses_the_lopr_recipes_store_and_model(lopr_recip
     _check_report(out, {"fixed_frame", "ego_warp_cv", "ego_warp_plan", "lopr"})
 
 
+@pytest.mark.slow       # ~33 s: every baseline's tiny training; each baseline's engine steps stay in the default suite
 def test_table2_tiny_trains_every_baseline_and_writes_one_row_per_model(lopr_recipe_run, synth_store, tmp_path):
     """The Table 2 recipe at its tiny size: every learned baseline through a train_baseline stage, LOPR's
     stages taken from the LOPR recipe's tiny run, one table with a row per model and its paired columns."""
@@ -368,6 +369,7 @@ def test_the_sample_spread_recipe_tiny_pairs_each_temperature_with_the_determini
     assert labels == {"det", "tau2", "tau3"}
 
 
+@pytest.mark.slow       # ~22 s: a conditioned tiny LOPR training and two evaluations (lopr_motion's slow test reuses it)
 def test_the_modalities_recipe_tiny_trains_an_ego_frame_lopr_on_every_modality(synth_store, vaegan_ckpt, tmp_path):
     """Issue 22's all-modality row at its tiny size: the test store (cameras and maps) stands in for
     the camera stores, an untrained planned ego-frame LOPR for lopr_ego_frame's."""
