@@ -21,7 +21,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "to_future_frames", "window_pose", "MOTIONS",
+__all__ = ["planar", "warp_frames", "to_last_observed", "future_poses", "covered_cells", "to_future_frames",
+           "window_pose", "MOTIONS",
            "STORE_RESOLUTION_M", "grid_geometry", "OnStoreGrid"]
 
 MOTIONS = ("constant_velocity", "planned")
@@ -116,6 +117,14 @@ def future_poses(pose: Tensor, t_obs: int, horizon: int, motion: str = "constant
     for _ in range(horizon - 1):
         steps.append(steps[-1] @ step)
     return torch.stack(steps, 1)
+
+
+def covered_cells(future: Tensor, shape: tuple[int, int], res: float, offset: tuple = (0.0, 0.0)) -> Tensor:
+    """``(B, F, H, W)`` bool: the cells of each future frame whose world point lies inside the last
+    observed grid, given the future frames' planar poses in it (``future`` ``(B, F, 3, 3)``,
+    :func:`future_poses`). Geometry alone: the cells a move of the last grid fills."""
+    ones = torch.ones(future.shape[0], future.shape[1], *shape, device=future.device)
+    return warp_frames(ones, future, res, offset, unknown=0.0) > 0.5
 
 
 def to_future_frames(forecast: Tensor, pose: Tensor, t_obs: int, motion: str, res: float,

@@ -194,10 +194,10 @@ def clustered_sem(values: np.ndarray, clusters: Sequence) -> float:
     return float(math.sqrt(g / (g - 1) * float((sums ** 2).sum())) / v.size)
 
 
-def _scene_label(ds, index: int) -> str:
-    """The scene of window ``index`` (with its store's index when the dataset reads several stores)."""
-    w = ds.windows[index]
-    return w.scene if len(ds.stores) == 1 else f"{w.store}/{w.scene}"
+def window_scenes(ds, indices) -> list[str]:
+    """The scene of each window ``indices`` of ``ds`` (with its store's index when ``ds`` reads several stores)."""
+    several = len(ds.stores) > 1
+    return [f"{w.store}/{w.scene}" if several else w.scene for w in (ds.windows[int(i)] for i in indices)]
 
 
 def _consecutive_is(frames: np.ndarray, threads: int) -> np.ndarray:
@@ -293,12 +293,10 @@ class _EvalRun:
 
 def _score_horizon(run: _EvalRun, ds, idx: np.ndarray, loaded, results, h: int) -> list[_Acc]:
     """Every model's forecasts of the windows ``idx`` of ``ds``, scored; resumes from and saves to ``run.tracker``."""
-    observed, device, tracker, speed, gif_dir, say = (run.observed, run.device, run.tracker, run.speed, run.gif_dir,
-                                                      run.say)
-    gifs, seed, batch_size, workers = run.gifs, run.seed, run.batch_size, run.workers
-    gif_at = set(_evenly_spaced(len(idx), min(gifs, len(idx))).tolist()) if gif_dir is not None else set()
+    tracker, speed = run.tracker, run.speed
+    gif_at = set(_evenly_spaced(len(idx), min(run.gifs, len(idx))).tolist()) if run.gif_dir is not None else set()
     accs, pos = [_Acc() for _ in loaded], 0
-    gens = [torch.Generator(device=device).manual_seed(seed) for _ in loaded]
+    gens = [torch.Generator(device=run.device).manual_seed(run.seed) for _ in loaded]
     saved = tracker.load(h) if tracker is not None else None
     if saved is not None and saved["windows"] == len(idx):       # an interrupted run of this evaluation
         accs, pos = saved["accs"], saved["pos"]
@@ -308,25 +306,25 @@ def _score_horizon(run: _EvalRun, ds, idx: np.ndarray, loaded, results, h: int) 
             r.gifs = list(made)
         if saved["speed"] is not None:
             speed.observed, speed.horizon, speed.conditioning = saved["speed"]
-        say(f"{observed}->{h}: resuming after {pos} of {len(idx)} windows ({tracker.dir})")
-    for batch in _batches(ds, idx[pos:], batch_size, workers):
+        run.say(f"{run.observed}->{h}: resuming after {pos} of {len(idx)} windows ({tracker.dir})")
+    for batch in _batches(ds, idx[pos:], run.batch_size, run.workers):
         ogm = batch["ogm"]
-        obs, target = ogm[:, :observed], ogm[:, observed:].numpy()
+        obs, target = ogm[:, :run.observed], ogm[:, run.observed:].numpy()
         speed.offer(batch, obs, h)
         threads = max(1, torch.get_num_threads())
         tc_true = _consecutive_is(target, threads)
         for mi, (label, _, model) in enumerate(loaded):
-            cond = {k: (batch[k].to(device) if isinstance(batch[k], torch.Tensor) else batch[k])
+            cond = {k: (batch[k].to(run.device) if isinstance(batch[k], torch.Tensor) else batch[k])
                     for k in model.conditioning_keys if k in batch}
             with torch.inference_mode():
-                pred = model.predict(obs.to(device), int(h), results[mi].samples, conditioning=cond,
+                pred = model.predict(obs.to(run.device), int(h), results[mi].samples, conditioning=cond,
                                      generator=gens[mi])
             pred = pred.float().cpu().numpy()
             is_v, best, choice = accs[mi].add(pred, target, tc_true, threads)
             for b in range(obs.shape[0]):
                 if pos + b in gif_at:
-                    results[mi].gifs.append(_render_gif(gif_dir, label, batch, b, obs, target, pred, choice, is_v,
-                                                        best, ds.grid, observed, h))
+                    results[mi].gifs.append(_render_gif(run.gif_dir, label, batch, b, obs, target, pred, choice, is_v,
+                                                        best, ds.grid, run.observed, h))
         pos += obs.shape[0]
         if tracker is not None:
             tracker.save(h, dict(windows=len(idx), pos=pos, accs=accs, generators=[g.get_state() for g in gens],
@@ -412,7 +410,7 @@ def evaluate(store: str | os.PathLike, split: str | None, models: Sequence[Any],
         idx = _evenly_spaced(len(ds), max_sequences)
         say(f"{observed}->{h}: {len(idx)} of {len(ds)} windows from {len(ds.scene_info)} scenes")
         accs = _score_horizon(run, ds, idx, loaded, results, int(h))
-        scenes = [_scene_label(ds, int(i)) for i in idx]
+        scenes = window_scenes(ds, idx)
         for a, r in zip(accs, results):
             r.horizons[int(h)] = hm = a.metrics(h, observed, r.samples)
             hm.scene_per_sequence = list(scenes)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, future_poses, warp_frames, window_pose
+from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, covered_cells, future_poses, window_pose
 from .base import Predictor, conditioning_for
 
 __all__ = ["EgoFillConfig", "EgoFilled", "ego_motion_of", "split_fill_spec", "FILL_OPTION"]
@@ -83,8 +83,7 @@ class EgoFilled(OnStoreGrid, Predictor):
         """``(B, horizon, H, W)`` bool: the future cells whose world point lay inside the last observed grid."""
         cfg = self.config
         future = future_poses(pose, t_obs, horizon, cfg.motion)                          # (B, F, 3, 3)
-        ones = torch.ones(pose.shape[0], horizon, *shape, device=pose.device)
-        return warp_frames(ones, future, cfg.resolution_m, tuple(cfg.ego_offset_m), unknown=0.0) > 0.5
+        return covered_cells(future, shape, cfg.resolution_m, tuple(cfg.ego_offset_m))
 
     def _predict(self, observed: Tensor, horizon: int, num_samples: int, conditioning: dict,
                  generator: torch.Generator | None) -> Tensor:

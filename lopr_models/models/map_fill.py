@@ -32,10 +32,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, future_poses, warp_frames, window_pose
+from ..ego_frame import STORE_RESOLUTION_M, OnStoreGrid, covered_cells, future_poses, window_pose
 from ..metrics import FREE_THRESHOLD, OCCUPIED_THRESHOLD
 from ..registry import register_model
 from .base import Predictor
+from .ego_warp import warp_last_frame
 
 __all__ = ["MapFillConfig", "MapFill", "CLASS_VALUES"]
 
@@ -125,12 +126,9 @@ class MapFill(OnStoreGrid, Predictor):
         pose = window_pose(conditioning, self.registry_name or "map_fill", observed.device,
                            why="it fills the cells that enter the grid along the planned trajectory")
         future = future_poses(pose, observed.shape[1], horizon, "planned")
-        cfg, b, f = self.config, observed.shape[0], horizon
-        last = observed[:, -1:].expand(b, f, *observed.shape[-2:])
-        geometry = (cfg.resolution_m, tuple(cfg.ego_offset_m))
-        moved = warp_frames(last, future, *geometry, unknown=0.5).to(observed.dtype)
-        covered = warp_frames(torch.ones_like(last), future, *geometry, unknown=0.0) > 0.5
-        return moved, covered
+        geometry = (self.config.resolution_m, tuple(self.config.ego_offset_m))
+        moved = warp_last_frame(observed[:, -1], future, *geometry).to(observed.dtype)
+        return moved, covered_cells(future, tuple(observed.shape[-2:]), *geometry)
 
     def _future_maps(self, conditioning: dict, t_obs: int, horizon: int, like: Tensor) -> Tensor | None:
         if not self.config.use_map:

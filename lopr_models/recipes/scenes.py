@@ -22,7 +22,7 @@ __all__ = ["with_scene_errors"]
 def _recorded_or_rebuilt(result: dict, meta: dict, horizon: int, st: dict) -> list[str] | None:
     """The scene of each window one model was scored on at ``horizon``; None when the store is gone."""
     from ..data import OGMSequenceDataset
-    from ..evaluation.harness import _evenly_spaced
+    from ..evaluation.harness import _evenly_spaced, window_scenes
 
     hm = result["horizons"][str(horizon)]
     if hm.get("scene_per_sequence"):
@@ -36,7 +36,7 @@ def _recorded_or_rebuilt(result: dict, meta: dict, horizon: int, st: dict) -> li
     idx = _evenly_spaced(len(ds), len(hm["is_per_sequence"]))
     if len(idx) != len(hm["is_per_sequence"]):
         return None
-    return [ds.windows[int(i)].scene for i in idx]
+    return window_scenes(ds, idx)
 
 
 def with_scene_errors(paired: list[dict], stage_dir: Path, st: dict) -> list[dict]:
