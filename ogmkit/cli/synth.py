@@ -21,6 +21,8 @@ def nuscenes(
     location: Annotated[Optional[list[str]], typer.Option(help="Restrict to these map names (repeatable).")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Scenes generated in parallel processes.")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing non-empty --out.")] = False,
+    world: Annotated[str, typer.Option(help="Building layout: suburb (set back from the sidewalk) or downtown "
+                                            "(fronting it, narrow gaps).")] = "suburb",
 ):
     """Write a procedural city seen by a nuScenes-like sensor rig as a nuScenes dataroot."""
     from rich.console import Console
@@ -33,8 +35,12 @@ def nuscenes(
     for loc in location or []:
         if loc not in LOCATIONS:
             raise typer.BadParameter(f"unknown location {loc!r}; choose from {', '.join(LOCATIONS)}")
+    from ..synth.world import WORLD_STYLES
+
+    if world not in WORLD_STYLES:
+        raise typer.BadParameter(f"unknown world {world!r}; choose from {', '.join(WORLD_STYLES)}")
     cfg = SynthConfig(n_scenes=scenes, seconds=seconds, seed=seed, version=version, camera_hz=camera_hz,
-                      cameras=cameras, locations=tuple(location or ()))
+                      cameras=cameras, locations=tuple(location or ()), world=world)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=False) as prog:
         tasks = {}

@@ -66,6 +66,29 @@ def stable_seed(*parts) -> int:
     return int.from_bytes(h[:8], "little")
 
 
+#: named building layouts (``WorldConfig`` overrides): ``suburb`` is the default; in ``downtown`` the
+#: buildings front the sidewalk with narrow gaps, so what lies beyond the kerb is walls and the
+#: shadows behind them, and the map's drivable area says where the street opens up ahead.
+WORLD_STYLES = {
+    "suburb": {},
+    "downtown": {"building_setback_m": (0.6, 1.2), "building_gap_m": (0.8, 3.0), "building_share": 0.9,
+                 "wall_share": 0.08, "packed_lots": True},
+}
+
+
+def world_overrides(style) -> dict:
+    """``WorldConfig`` overrides from a style name of :data:`WORLD_STYLES` or a dict of fields."""
+    if isinstance(style, str):
+        if style not in WORLD_STYLES:
+            raise ValueError(f"unknown world style {style!r}; choose from {', '.join(WORLD_STYLES)}")
+        return dict(WORLD_STYLES[style])
+    fields = set(WorldConfig.__dataclass_fields__) - {"location", "seed", "size_m"}
+    bad = sorted(set(style) - fields)
+    if bad:
+        raise ValueError(f"unknown WorldConfig field(s) {bad}; the world takes {sorted(fields)}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in style.items()}
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """Parameters of one location's city. Lengths in metres, speeds in m/s."""
@@ -84,6 +107,26 @@ class WorldConfig:
     curve_fraction: float = 0.35        #: fraction of roads that are curved
     drop_edge_fraction: float = 0.12    #: removed roads, which leave T-junctions
     crossing_width_m: float = 3.0
+    #: how far buildings stand back from the sidewalk's outer edge (uniform range)
+    building_setback_m: tuple = (1.5, 6.0)
+    #: the gap left after a building before the next lot along a road (uniform range)
+    building_gap_m: tuple = (3.0, 12.0)
+    building_share: float = 0.6         #: lots that are buildings ...
+    wall_share: float = 0.2             #: ... walls or hedges (the rest stay empty)
+    #: lots side by side: each starts where the previous gap ends and is checked by its own cells. The
+    #: default puts a lot's centre there (a long lot after a short one overlaps it and is dropped) and
+    #: checks its axis-aligned box (which keeps a rotated lot off a sidewalk it should front); it stays
+    #: the default because it keeps the worlds generated before
+    packed_lots: bool = False
+
+    def __post_init__(self):
+        for name in ("building_setback_m", "building_gap_m"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"WorldConfig.{name} must be a range 0 <= low <= high, got {getattr(self, name)!r}")
+        if not (0 <= self.building_share and 0 <= self.wall_share and self.building_share + self.wall_share <= 1):
+            raise ValueError("WorldConfig.building_share and wall_share must be >= 0 and sum to at most 1, "
+                             f"got {self.building_share} and {self.wall_share}")
 
     @property
     def terrain(self) -> str:
@@ -457,22 +500,55 @@ class World:
 
     # ---------------------------------------------------------------- scenery
     def _free_terrain(self, poly: np.ndarray, claimed: np.ndarray, margin_cells: int = 0) -> bool:
-        """True when a footprint lies entirely on unclaimed terrain (checked on the surface raster)."""
+        """True when a footprint lies entirely on unclaimed terrain (checked on the surface raster).
+
+        By default the footprint's axis-aligned box (grown by ``margin_cells``) is checked, which is
+        conservative for rotated footprints; with ``WorldConfig.packed_lots`` only the cells of the
+        rectangle itself grown by the margin, so lots can front a sidewalk that is not axis-aligned."""
         res, n = self.surf_res, self.surf_n
         lo = np.floor(poly.min(0) / res).astype(int) - margin_cells
         hi = np.ceil(poly.max(0) / res).astype(int) + margin_cells
         if lo.min() < 0 or hi.max() >= n:
             return False
+        if self.cfg.packed_lots:
+            ii, jj = self._rectangle_cells(poly, margin_cells * res, res)
+            return bool((self.surface[ii, jj] == SURF_TERRAIN).all() and not claimed[ii, jj].any())
         sub = self.surface[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
         cl = claimed[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
-        # Bounding-box test is conservative for rotated footprints: fine for placement.
         return bool((sub == SURF_TERRAIN).all() and not cl.any())
 
     @staticmethod
-    def _claim(poly, claimed, res):
+    def _rectangle_cells(poly: np.ndarray, margin_m: float, res: float) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the raster cells whose centres lie in the rectangle ``poly`` (4 corners in
+        order, :meth:`_footprint`) grown by ``margin_m`` on every side; all of them inside the raster."""
+        c = poly.mean(0)
+        u, v = poly[1] - poly[0], poly[3] - poly[0]
+        hl, hw = np.linalg.norm(u) / 2, np.linalg.norm(v) / 2
+        u, v = u / max(2 * hl, 1e-9), v / max(2 * hw, 1e-9)
+        lo = np.floor((poly.min(0) - margin_m) / res).astype(int)
+        hi = np.ceil((poly.max(0) + margin_m) / res).astype(int)
+        jj, ii = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
+        d = np.stack([(jj + 0.5) * res - c[0], (ii + 0.5) * res - c[1]], -1)
+        inside = (np.abs(d @ u) <= hl + margin_m) & (np.abs(d @ v) <= hw + margin_m)
+        return ii[inside], jj[inside]
+
+    def _claim(self, poly, claimed, res):
+        if self.cfg.packed_lots:
+            ii, jj = self._rectangle_cells(poly, 0.0, res)
+            ok = (ii >= 0) & (jj >= 0) & (ii < claimed.shape[0]) & (jj < claimed.shape[1])
+            claimed[ii[ok], jj[ok]] = True
+            return
         lo = np.floor(poly.min(0) / res).astype(int)
         hi = np.ceil(poly.max(0) / res).astype(int)
         claimed[max(lo[1], 0):hi[1] + 1, max(lo[0], 0):hi[0] + 1] = True
+
+    @staticmethod
+    def _lot_axes(s: np.ndarray, tang: np.ndarray, at: float, side: int) -> tuple[int, np.ndarray, np.ndarray]:
+        """The sample index of arc length ``at`` along an edge, the edge's direction there and the
+        normal towards ``side``."""
+        i = min(int(np.searchsorted(s, at)), len(s) - 1)
+        u = tang[i]
+        return i, u, np.array([-u[1], u[0]]) * side
 
     @staticmethod
     def _footprint(c, u, length, width):
@@ -500,9 +576,11 @@ class World:
                     u = tang[i]
                     nrm = np.array([-u[1], u[0]]) * side
                     kind = rng.random()
-                    if kind < 0.6:
+                    if kind < cfg.building_share:
                         length, depth = rng.uniform(10, 28), rng.uniform(8, 18)
-                        setback = rng.uniform(1.5, 6.0)
+                        if cfg.packed_lots:
+                            i, u, nrm = self._lot_axes(s, tang, pos + length / 2, side)
+                        setback = rng.uniform(*cfg.building_setback_m)
                         c = xy[i] + nrm * (edge_off + setback + depth / 2)
                         fp = self._footprint(c, u, length, depth)
                         if self._free_terrain(fp, claimed, 2):
@@ -511,9 +589,11 @@ class World:
                             col = rng.integers(90, 210, 3)
                             sets.append(make_boxes(c[0], c[1], self.ground_height(c[0], c[1]) - 0.5, height + 0.5,
                                                    length, depth, np.arctan2(u[1], u[0]), CLS_MANMADE, -1, col, 0.35))
-                        pos += length + rng.uniform(3, 12)
-                    elif kind < 0.8:
+                        pos += length + rng.uniform(*cfg.building_gap_m)
+                    elif kind < cfg.building_share + cfg.wall_share:
                         length = rng.uniform(8, 25)
+                        if cfg.packed_lots:
+                            i, u, nrm = self._lot_axes(s, tang, pos + length / 2, side)
                         c = xy[i] + nrm * (edge_off + 1.0)
                         fp = self._footprint(c, u, length, 0.3)
                         if self._free_terrain(fp, claimed, 1):

@@ -32,7 +32,7 @@ import numpy as np
 
 from .agents import KIND_EGO, KIND_PARKED, KIND_PEDESTRIAN, simulate
 from .sensors import LidarSpec, ego_pose_matrix, lidar_sweep, nuscenes_cameras, quat_from_matrix, render_camera
-from .world import LOCATIONS, TERRAIN_OF_LOCATION, BoxSet, World, WorldConfig, stable_seed
+from .world import LOCATIONS, TERRAIN_OF_LOCATION, BoxSet, World, WorldConfig, stable_seed, world_overrides
 
 # The 32 nuScenes-lidarseg categories, in index order.
 CATEGORIES = [
@@ -111,6 +111,8 @@ class SynthConfig:
     locations: tuple = ()          #: empty: round robin over the four map names
     world_size_m: float = 800.0
     jpeg_quality: int = 90
+    #: the building layout: a name of world.WORLD_STYLES ("suburb", "downtown") or WorldConfig overrides
+    world: str | dict = "suburb"
 
     def location_of(self, i: int) -> str:
         locs = self.locations or LOCATIONS
@@ -131,10 +133,11 @@ class SceneOutput:
 _WORLDS: dict = {}
 
 
-def get_world(location: str, seed: int, size_m: float) -> World:
-    key = (location, seed, size_m)
+def get_world(location: str, seed: int, size_m: float, style: str | dict = "suburb") -> World:
+    over = world_overrides(style)
+    key = (location, seed, size_m, tuple(sorted(over.items())))
     if key not in _WORLDS:
-        _WORLDS[key] = World(WorldConfig(location=location, seed=seed, size_m=size_m))
+        _WORLDS[key] = World(WorldConfig(location=location, seed=seed, size_m=size_m, **over))
     return _WORLDS[key]
 
 
@@ -153,7 +156,7 @@ def generate_scene(root: Path, cfg: SynthConfig, index: int, progress=None) -> S
     """Simulate scene ``index`` and write its files under ``root``; return its table rows."""
     t_start = time.perf_counter()
     location = cfg.location_of(index)
-    world = get_world(location, cfg.seed, cfg.world_size_m)
+    world = get_world(location, cfg.seed, cfg.world_size_m, cfg.world)
     scene_seed = stable_seed("scene", cfg.seed, index)
     rng = np.random.default_rng(scene_seed)
     agents = simulate(world, scene_seed, cfg.seconds)
@@ -364,7 +367,7 @@ def _write_location_map(tmp: Path, cfg: SynthConfig, loc: str) -> tuple[str, str
     from .nuscenes_map import write_map_expansion, write_map_mask_png
 
     t0 = time.perf_counter()
-    world = get_world(loc, cfg.seed, cfg.world_size_m)
+    world = get_world(loc, cfg.seed, cfg.world_size_m, cfg.world)
     geom = _map_geometry(world)
     write_map_expansion(tmp, loc, geom, seed=cfg.seed)
     mtok = token("map", cfg.seed, loc)

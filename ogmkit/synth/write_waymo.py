@@ -245,7 +245,7 @@ def waymo_cameras(scale: float = 0.25) -> list[WaymoCameraSpec]:
 @dataclass
 class WaymoSynthConfig:
     """What ``ogmkit synth waymo`` generates. Segment ``i`` is ``write_nuscenes``'s scene ``i`` for the same
-    ``seed``, ``seconds``, ``locations`` and ``world_size_m``."""
+    ``seed``, ``seconds``, ``locations``, ``world_size_m`` and ``world``."""
 
     n_segments: int = 2
     seconds: float = 20.0
@@ -255,6 +255,7 @@ class WaymoSynthConfig:
     camera_scale: float = 0.25        #: 480 x 320 (front) and 480 x 222 (side) images
     locations: tuple = ()             #: empty: round robin over the four map names, as write_nuscenes
     world_size_m: float = 800.0
+    world: str | dict = "suburb"      #: the building layout, as write_nuscenes.SynthConfig.world
     jpeg_quality: int = 90
     rolling_shutter: bool = True      #: cast every column chunk from its own pose; False: all from the frame pose
     lidar_pose: bool = True           #: write the per-pixel pose component (only meaningful with rolling_shutter)
@@ -269,7 +270,8 @@ class WaymoSynthConfig:
     def from_nuscenes(cls, cfg: SynthConfig, **overrides) -> "WaymoSynthConfig":
         """The Waymo rendering of the scenes of a nuScenes synthetic config (same world, seeds, agents)."""
         base = dict(n_segments=cfg.n_scenes, seconds=cfg.seconds, seed=cfg.seed, cameras=cfg.cameras,
-                    locations=tuple(cfg.locations), world_size_m=cfg.world_size_m, jpeg_quality=cfg.jpeg_quality)
+                    locations=tuple(cfg.locations), world_size_m=cfg.world_size_m, world=cfg.world,
+                    jpeg_quality=cfg.jpeg_quality)
         base.update(overrides)
         return cls(**base)
 
@@ -448,7 +450,7 @@ def generate_segment(root: Path, cfg: WaymoSynthConfig, index: int, progress=Non
     """
     t_begin = time.perf_counter()
     location = cfg.location_of(index)
-    world = get_world(location, cfg.seed, cfg.world_size_m)
+    world = get_world(location, cfg.seed, cfg.world_size_m, cfg.world)
     scene_seed = stable_seed("scene", cfg.seed, index)
     from .agents import simulate
     agents = simulate(world, scene_seed, cfg.seconds)
