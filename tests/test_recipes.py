@@ -197,7 +197,7 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                                                      "lopr_residual", "lopr_residual_gate", "lopr_sample_spread",
                                                                      "lopr_ego_modalities", "lopr_motion",
                                                                      "lopr_motion_confirm", "lopr_map_fill",
-                                                                     "lopr_map_fill_confirm")])
+                                                                     "lopr_map_fill_confirm", "lopr_downtown")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -511,6 +511,23 @@ def test_the_map_fill_confirmation_tiny_pairs_the_two_fills_on_the_fresh_seed(sy
     assert {("plan_fill_map", "plan_fill_blind"), ("warp_fill_map", "warp_fill_blind"),
             ("warp_fill_blind", "warp_fill_lopr")} <= paired
     assert all("sem_scene" in p for p in json.loads((out / "eval_15" / "paired.json").read_text()))
+
+
+@pytest.mark.slow       # ~70 s: two tiny stores with cameras, five tiny trainings, three evaluations
+def test_the_downtown_recipe_tiny_builds_its_own_stores_and_pairs_the_map_fill_with_the_blind_one(tmp_path):
+    """lopr_downtown.json at its tiny size from an empty folder: its stores are of the downtown world
+    (nothing is taken from another recipe), and every evaluation pairs the map fill with the blind one."""
+    out = tmp_path / "downtown"
+    summary = run_recipe(REPO / "recipes" / "lopr_downtown.json", out, size="tiny", jobs=0, say=lambda m: None)
+    assert all(s.get("output") is not None for s in summary["stages"].values())
+    for store in ("store", "heldout_store"):
+        manifest = json.loads((out / store / "nuscenes" / "synth_manifest.json").read_text())
+        assert manifest["config"]["world"] == "downtown"
+    for ev in ("eval_fills", "eval", "eval_heldout"):
+        paired = {(p["a"], p["b"]) for p in json.loads((out / ev / "paired.json").read_text())}
+        assert ("warp_fill_map", "warp_fill_blind") in paired
+    assert ("all_fill_map", "plan_fill_blind") in {(p["a"], p["b"]) for p in
+                                                   json.loads((out / "eval_heldout" / "paired.json").read_text())}
 
 
 def test_from_a_run_finds_a_stage_that_names_another_recipes(tmp_path):
