@@ -72,6 +72,22 @@ def _attempts(stage: dict) -> int:
     return n
 
 
+def _paired_table(paired: list[dict]) -> list[str]:
+    """The markdown lines of an evaluation's paired differences; the scene-clustered columns only when
+    every entry has them."""
+    cols = [("model", "---", lambda p: p["a"]), ("minus", "---", lambda p: p["b"]),
+            ("horizon", "---:", lambda p: p["horizon"]), ("mean", "---:", lambda p: f"{p['mean']:+.2f}"),
+            ("sem", "---:", lambda p: f"{p['sem']:.2f}")]
+    by_scene = all("sem_scene" in p for p in paired)
+    if by_scene:
+        cols += [("sem (scenes)", "---:", lambda p: f"{p['sem_scene']:.2f}"), ("scenes", "---:", lambda p: p["n_scenes"])]
+    cols += [("windows better", "---:", lambda p: p["wins"]), ("n", "---:", lambda p: p["n"])]
+    intro = ("Paired differences (window by window; negative: the first model is better"
+             + ("; sem (scenes): the standard error with scenes as the units" if by_scene else "") + "):")
+    return [intro, "", "| " + " | ".join(c[0] for c in cols) + " |", "|" + "|".join(c[1] for c in cols) + "|",
+            *("| " + " | ".join(str(c[2](p)) for c in cols) + " |" for p in paired), ""]
+
+
 def write_report(recipe: dict, summary: dict, out: Path) -> None:
     """``results.md`` and ``results.csv``: every evaluation, its paired differences, reconstruction
     figures and stage times."""
@@ -89,20 +105,11 @@ def write_report(recipe: dict, summary: dict, out: Path) -> None:
         lines += [f"## {name}", "", Path(res["results"]).read_text().split("\n", 2)[2].strip(), ""]
         paired = with_scene_errors(res["paired"], Path(res["results"]).parent, recipe["stages"].get(name, {}))
         if paired:
-            by_scene = all("sem_scene" in p for p in paired)
-            lines += ["Paired differences (window by window; negative: the first model is better"
-                      + ("; sem (scenes): the standard error with scenes as the units" if by_scene else "") + "):", "",
-                      "| model | minus | horizon | mean | sem | " + ("sem (scenes) | scenes | " if by_scene else "")
-                      + "windows better | n |", "|---|---|---:|---:|---:|" + ("---:|---:|" if by_scene else "")
-                      + "---:|---:|"]
+            lines += _paired_table(paired)
             for p in paired:
-                scene = f"{p['sem_scene']:.2f} | {p['n_scenes']} | " if by_scene else ""
-                lines.append(f"| {p['a']} | {p['b']} | {p['horizon']} | {p['mean']:+.2f} | {p['sem']:.2f} | {scene}"
-                             f"{p['wins']} | {p['n']} |")
                 rows.append({"evaluation": name, "kind": "paired", "model": p["a"], "reference": p["b"],
                              "horizon": p["horizon"], "mean": p["mean"], "sem": p["sem"], "wins": p["wins"], "n": p["n"],
                              "sem_scene": p.get("sem_scene", ""), "n_scenes": p.get("n_scenes", "")})
-            lines.append("")
         for lab, hs in res["table"].items():
             for h, v in hs.items():
                 rows.append({"evaluation": name, "kind": "is_best_of_k", "model": lab, "reference": "", "horizon": h,
