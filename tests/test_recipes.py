@@ -197,7 +197,8 @@ SLOW_TINY = ("lopr_speed", "training_speed", "diffusion_speed")
                                                                      "lopr_residual", "lopr_residual_gate", "lopr_sample_spread",
                                                                      "lopr_ego_modalities", "lopr_motion",
                                                                      "lopr_motion_confirm", "lopr_map_fill",
-                                                                     "lopr_map_fill_confirm", "lopr_downtown")])
+                                                                     "lopr_map_fill_confirm", "lopr_downtown",
+                                                                     "lopr_downtown_confirm")])
 def test_recipe_runs_at_tiny_size(name, synth_store, tmp_path):
     recipe = load_recipe(REPO / "recipes" / f"{name}.json", "tiny")
     stores = {"store": synth_store} if "store" in recipe["stages"] else {}
@@ -528,6 +529,27 @@ def test_the_downtown_recipe_tiny_builds_its_own_stores_and_pairs_the_map_fill_w
         assert ("warp_fill_map", "warp_fill_blind") in paired
     assert ("all_fill_map", "plan_fill_blind") in {(p["a"], p["b"]) for p in
                                                    json.loads((out / "eval_heldout" / "paired.json").read_text())}
+
+
+@pytest.mark.slow       # ~40 s: a tiny downtown store with cameras and two evaluations of five models
+def test_the_downtown_confirmation_tiny_scores_the_given_models_on_its_own_downtown_store(tmp_path):
+    """lopr_downtown_confirm.json at its tiny size with untrained tiny models given for lopr_downtown's:
+    it builds its own downtown store and pairs the all-modality row with the trajectory-only one."""
+    import torch
+    from lopr_models import create_model, save_checkpoint
+
+    torch.manual_seed(0)
+    plan = save_checkpoint(create_model("lopr_tiny", ego_frame="planned"), tmp_path / "plan")
+    given = {"lopr_downtown.lopr_ego_plan": plan, "lopr_downtown.lopr_ego_all": plan,
+             "lopr_downtown.map_fill": save_checkpoint(create_model("map_fill_tiny"), tmp_path / "fill"),
+             "lopr_downtown.map_fill_blind": save_checkpoint(create_model("map_fill_blind_tiny"), tmp_path / "blind")}
+    out = tmp_path / "downtown_confirm"
+    run_recipe(REPO / "recipes" / "lopr_downtown_confirm.json", out, size="tiny", stores=given, jobs=0,
+               say=lambda m: None)
+    manifest = json.loads((out / "confirm_store" / "nuscenes" / "synth_manifest.json").read_text())
+    assert manifest["config"]["world"] == "downtown" and manifest["config"]["seed"] == 13
+    paired = {(p["a"], p["b"]) for s in ("eval_15", "eval_30") for p in json.loads((out / s / "paired.json").read_text())}
+    assert {("all_fill_map", "plan_fill_blind"), ("warp_fill_map", "warp_fill_blind")} <= paired
 
 
 def test_from_a_run_finds_a_stage_that_names_another_recipes(tmp_path):
