@@ -96,5 +96,5 @@ def test_the_cli_refuses_an_unknown_world(tmp_path):
     from ogmkit.cli.main import app
 
     r = CliRunner().invoke(app, ["synth", "nuscenes", "--out", str(tmp_path / "x"), "--world", "city"])
-    assert r.exit_code != 0 and "unknown world 'city'" in r.output
+    assert r.exit_code != 0 and "unknown world style 'city'" in r.output
     assert not (tmp_path / "x").exists()

@@ -29,7 +29,7 @@ def entering_cell_shares(data: str, split: str | None = None, scenes: list[str] 
 
     from lopr_models.data import OGMSequenceDataset
     from lopr_models.ego_frame import covered_cells, future_poses, grid_geometry
-    from lopr_models.metrics import FREE_THRESHOLD, OCCUPIED_THRESHOLD
+    from lopr_models.metrics import discretize
 
     ds = OGMSequenceDataset(data, split=split, scenes=scenes, observed=5, future=future, maps=True,
                             trajectory=True, location=False)
@@ -40,8 +40,7 @@ def entering_cell_shares(data: str, split: str | None = None, scenes: list[str] 
         s = ds[i]
         moves = future_poses(torch.as_tensor(s["pose"])[None], 5, future, "planned")
         covered = covered_cells(moves, tuple(s["ogm"].shape[-2:]), *geometry)[0].numpy()
-        truth = np.asarray(s["ogm"][5:], np.float32)
-        cls = np.where(truth >= OCCUPIED_THRESHOLD, 0, np.where(truth >= FREE_THRESHOLD, 1, 2))
+        cls = discretize(np.asarray(s["ogm"][5:], np.float32))         # 0 occupied, 1 occluded, 2 free
         drivable = np.asarray(s["map"][5:, 0]) > 0
         for layer in (0, 1):
             counts[layer] += np.bincount(cls[~covered & (drivable == bool(layer))], minlength=3)

@@ -35,10 +35,12 @@ def nuscenes(
     for loc in location or []:
         if loc not in LOCATIONS:
             raise typer.BadParameter(f"unknown location {loc!r}; choose from {', '.join(LOCATIONS)}")
-    from ..synth.world import WORLD_STYLES
+    from ..synth.world import world_overrides
 
-    if world not in WORLD_STYLES:
-        raise typer.BadParameter(f"unknown world {world!r}; choose from {', '.join(WORLD_STYLES)}")
+    try:
+        world_overrides(world)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
     cfg = SynthConfig(n_scenes=scenes, seconds=seconds, seed=seed, version=version, camera_hz=camera_hz,
                       cameras=cameras, locations=tuple(location or ()), world=world)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),

@@ -520,7 +520,8 @@ class World:
     @staticmethod
     def _rectangle_cells(poly: np.ndarray, margin_m: float, res: float) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the raster cells whose centres lie in the rectangle ``poly`` (4 corners in
-        order, :meth:`_footprint`) grown by ``margin_m`` on every side; all of them inside the raster."""
+        order, :meth:`_footprint`) grown by ``margin_m`` on every side; near the world's edge some may lie
+        outside the raster (the callers check)."""
         c = poly.mean(0)
         u, v = poly[1] - poly[0], poly[3] - poly[0]
         hl, hw = np.linalg.norm(u) / 2, np.linalg.norm(v) / 2
