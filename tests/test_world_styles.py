@@ -77,7 +77,7 @@ def test_world_overrides_name_the_problem():
         WorldConfig(building_share=0.9, wall_share=0.2)
 
 
-def test_the_style_reaches_the_writers(tmp_path):
+def test_the_style_reaches_the_writers():
     from ogmkit.synth.write_nuscenes import SynthConfig, get_world
     from ogmkit.synth.write_waymo import WaymoSynthConfig
 
